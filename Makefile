@@ -1,0 +1,55 @@
+# headsync: `make sim` and `make test` work on a fresh clone; both run the set-up first.
+SHELL := /bin/bash
+PY_SYS ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.setup-stamp
+DEB_PACKAGES := espeak-ng libportaudio2 pulseaudio pulseaudio-utils libasound2-plugins \
+	sox libosmesa6 libegl1 libgl1-mesa-dri
+EXTRAS := dev,sim,train
+OUT ?= out
+
+.PHONY: help setup test sim bench train report lint clean
+
+help: ## list the targets
+	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-8s %s\n", $$1, $$2}'
+
+setup: $(STAMP) ## create .venv, install Debian packages and headsync with its extras
+
+$(STAMP): pyproject.toml
+	@missing=$$(for p in $(DEB_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
+	if [ -n "$$missing" ]; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    echo "installing Debian packages:" $$missing; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing; \
+	  else \
+	    echo "headsync needs these Debian packages; run:"; \
+	    echo "  sudo apt-get update && sudo apt-get install -y $$missing"; exit 1; \
+	  fi; \
+	fi
+	test -x $(PY) || $(PY_SYS) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e ".[$(EXTRAS)]"
+	touch $(STAMP)
+
+test: setup ## run the test suite (the CI gate)
+	$(PY) -m pytest -q
+
+sim: setup ## play the shipped speech sample through the pipeline into the MuJoCo head
+	$(VENV)/bin/headsync sim sim/assets/sample_speech.wav --out $(OUT)/sim
+
+bench: setup ## benchmarks: prints a table, writes $(OUT)/bench.json
+	$(PY) -m tests.bench --json $(OUT)/bench.json
+
+train: setup ## regenerate the corpus and retrain the shipped models (about an hour)
+	$(VENV)/bin/headsync train --synth --out models
+
+report: setup ## regenerate models/REPORT.md and its figures from the shipped models
+	$(VENV)/bin/headsync report --out models
+
+lint: setup ## ruff
+	$(VENV)/bin/ruff check .
+
+clean: ## remove outputs and caches (keeps .venv)
+	rm -rf $(OUT) .pytest_cache .ruff_cache .hypothesis build *.egg-info
+	find . -name __pycache__ -not -path './$(VENV)/*' -prune -exec rm -rf {} +

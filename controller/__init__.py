@@ -1,0 +1,1 @@
+"""headsync controller: audio -> features -> regressor -> motion filter -> head mapping -> driver."""

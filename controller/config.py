@@ -1,0 +1,248 @@
+"""The pipeline configuration (``config/default.toml``) and robot profiles (``config/robots/``).
+
+Files are merged onto the shipped defaults, so a user file needs only the keys it changes.
+Relative paths in a file are resolved against the repository root when they exist there,
+else against the file's folder.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from controller.rates import Rates
+from controller.settings import ConfigError, field, from_dict, load_toml, merge
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+CONFIG_DIR = REPO_ROOT / "config"
+DEFAULT_CONFIG = CONFIG_DIR / "default.toml"
+FILTER_METHODS = ("ae", "mva", "gaussian", "savgol", "one_euro", "none")
+BACKENDS = ("dynamixel", "mujoco", "dry-run")
+MODES = ("paper", "low-latency")
+JOINTS = ("pan", "tilt", "roll")
+SERVO_MODELS = ("XL330-M288", "XL430-W250", "XM430-W350")
+
+
+@dataclass(frozen=True)
+class AudioConfig:
+    sample_rate_hz: int = field(16000, choices=(16000,))
+    block_ms: float = field(10.0, range=(1.0, 200.0))
+    queue_blocks: int = field(64, range=(2, 10000), doc="bounded capture queue")
+    device: str = field("", doc="sounddevice input device name or index; empty = default")
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    win_ms: float = field(25.0, range=(5.0, 100.0))
+    hop_ms: float = field(10.0, choices=(10.0,))
+    n_mfcc: int = field(13, range=(1, 64))
+    n_mels: int = field(40, range=(8, 128))
+    n_fft: int = field(512, choices=(256, 512, 1024, 2048))
+    fmin_hz: float = field(20.0, range=(0.0, 4000.0))
+    fmax_hz: float = field(8000.0, range=(1000.0, 8000.0))
+
+
+@dataclass(frozen=True)
+class ModelPair:
+    regressor: str
+    postfilter: str
+
+
+@dataclass(frozen=True)
+class ModelsConfig:
+    paper: ModelPair = field(default_factory=lambda: ModelPair(
+        "models/regressor.onnx", "models/postfilter.onnx"))
+    low_latency: ModelPair = field(default_factory=lambda: ModelPair(
+        "models/regressor_lowlatency.onnx", "models/postfilter_lowlatency.onnx"))
+
+    def for_mode(self, mode: str) -> ModelPair:
+        return self.paper if mode == "paper" else self.low_latency
+
+
+@dataclass(frozen=True)
+class MvaParams:
+    window: int = field(35, range=(1, 501))
+
+
+@dataclass(frozen=True)
+class GaussianParams:
+    sigma: float = field(8.0, range=(0.1, 100.0))
+    truncate: float = field(4.0, range=(1.0, 10.0))
+
+
+@dataclass(frozen=True)
+class SavgolParams:
+    window: int = field(31, range=(3, 501))
+    order: int = field(3, range=(0, 10))
+
+
+@dataclass(frozen=True)
+class OneEuroParams:
+    min_cutoff_hz: float = field(1.0, range=(0.001, 50.0))
+    beta: float = field(0.5, range=(0.0, 1000.0))
+    d_cutoff_hz: float = field(1.0, range=(0.001, 50.0))
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    method: str = field("ae", choices=FILTER_METHODS)
+    mva: MvaParams = field(default_factory=MvaParams)
+    gaussian: GaussianParams = field(default_factory=GaussianParams)
+    savgol: SavgolParams = field(default_factory=SavgolParams)
+    one_euro: OneEuroParams = field(default_factory=OneEuroParams)
+
+
+@dataclass(frozen=True)
+class JointMapping:
+    gain: float = field(1.0, range=(-10.0, 10.0))
+    offset_rad: float = field(0.0, range=(-3.1416, 3.1416))
+
+
+@dataclass(frozen=True)
+class IdleConfig:
+    enabled: bool = True
+    amplitude_rad: float = field(0.02, range=(0.0, 0.2))
+    period_s: float = field(6.0, range=(0.5, 60.0))
+    silence_s: float = field(1.0, range=(0.0, 30.0), doc="silence before idle motion fades in")
+
+
+@dataclass(frozen=True)
+class MappingConfig:
+    """Rotation vector (rx pitch, ry yaw, rz roll) -> joint angles (pan, tilt, roll)."""
+
+    pan: JointMapping = field(default_factory=JointMapping)
+    tilt: JointMapping = field(default_factory=JointMapping)
+    roll: JointMapping = field(default_factory=JointMapping)
+    max_velocity_rad_s: float = field(3.0, range=(0.01, 20.0))
+    max_acceleration_rad_s2: float = field(60.0, range=(0.1, 2000.0))
+    idle: IdleConfig = field(default_factory=IdleConfig)
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    control_rate_hz: int = field(100, choices=(100,))
+    late_policy: str = field("skip", choices=("skip", "hold"))
+    backend: str = field("dry-run", choices=BACKENDS)
+    profile: str = "config/robots/xl430_head.toml"
+    ramp_s: float = field(1.0, range=(0.0, 10.0))
+    telemetry: str = field("", doc="telemetry file; empty = none")
+    status_interval_s: float = field(0.5, range=(0.05, 60.0))
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    mode: str = field("paper", choices=MODES)
+    audio: AudioConfig = field(default_factory=AudioConfig)
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    models: ModelsConfig = field(default_factory=ModelsConfig)
+    filter: FilterConfig = field(default_factory=FilterConfig)
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+
+    def __post_init__(self) -> None:
+        Rates(sample_rate_hz=self.audio.sample_rate_hz, hop_ms=self.features.hop_ms,
+              win_ms=self.features.win_ms, control_rate_hz=self.runtime.control_rate_hz)
+        if self.features.win_ms * self.audio.sample_rate_hz / 1000 > self.features.n_fft:
+            raise ValueError(f"features.n_fft = {self.features.n_fft} is shorter than the "
+                             f"window of {self.features.win_ms} ms")
+        if self.filter.savgol.order >= self.filter.savgol.window:
+            raise ValueError("filter.savgol.order must be smaller than filter.savgol.window")
+
+    @property
+    def rates(self) -> Rates:
+        return Rates(sample_rate_hz=self.audio.sample_rate_hz, hop_ms=self.features.hop_ms,
+                     win_ms=self.features.win_ms, control_rate_hz=self.runtime.control_rate_hz)
+
+
+# --- robot profiles -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class JointProfile:
+    id: int = field(range=(0, 252))
+    model: str = field(choices=SERVO_MODELS)
+    direction: int = field(1, choices=(1, -1))
+    zero_offset_rad: float = field(0.0, range=(-3.1416, 3.1416),
+                                   doc="joint angle 0 = this servo angle from its centre")
+    min_rad: float = field(-1.0, range=(-3.1416, 3.1416))
+    max_rad: float = field(1.0, range=(-3.1416, 3.1416))
+    max_velocity_rad_s: float = field(3.0, range=(0.01, 20.0))
+    profile_velocity: int = field(0, range=(0, 32767), doc="0 = unlimited, 0.229 rpm units")
+    profile_acceleration: int = field(0, range=(0, 32767), doc="0 = unlimited, 214.577 rev/min2")
+    p_gain: int = field(800, range=(0, 16383))
+    i_gain: int = field(0, range=(0, 16383))
+    d_gain: int = field(0, range=(0, 16383))
+    neutral_rad: float = field(0.0, range=(-3.1416, 3.1416))
+
+    def __post_init__(self) -> None:
+        if not self.min_rad < self.max_rad:
+            raise ValueError(f"joint limits inverted: min_rad {self.min_rad} >= "
+                             f"max_rad {self.max_rad}")
+        if not self.min_rad <= self.neutral_rad <= self.max_rad:
+            raise ValueError(f"neutral_rad {self.neutral_rad} outside "
+                             f"[{self.min_rad}, {self.max_rad}]")
+
+
+@dataclass(frozen=True)
+class RobotProfile:
+    name: str
+    port: str = "/dev/ttyUSB0"
+    baud_rate: int = field(1_000_000, choices=(9600, 57600, 115200, 1_000_000, 2_000_000,
+                                               3_000_000, 4_000_000, 4_500_000))
+    read_rate_hz: float = field(20.0, range=(0.0, 100.0))
+    watchdog_ms: int = field(100, range=(0, 2540), doc="bus watchdog; 0 = off; 20 ms units")
+    silence_timeout_ms: int = field(300, range=(20, 10000))
+    max_retries: int = field(3, range=(0, 20))
+    hardware_error_policy: str = field("stop", choices=("stop", "reboot"))
+    cooldown_s: float = field(5.0, range=(0.0, 600.0))
+    shutdown: str = field("torque_off", choices=("torque_off", "hold"))
+    joints: dict[str, JointProfile] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        missing = [j for j in JOINTS if j not in self.joints]
+        extra = [j for j in self.joints if j not in JOINTS]
+        if missing or extra:
+            raise ValueError(f"joints must be exactly {', '.join(JOINTS)} "
+                             f"(missing: {missing or 'none'}, unknown: {extra or 'none'})")
+        ids = [j.id for j in self.joints.values()]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"joint ids must be distinct, got {ids}")
+        if self.watchdog_ms % 20:
+            raise ValueError(f"watchdog_ms = {self.watchdog_ms} must be a multiple of 20")
+
+    def joint(self, name: str) -> JointProfile:
+        return self.joints[name]
+
+
+def resolve_path(path: str, source: Path | None = None) -> Path:
+    """Resolve a path from a config file: absolute, repo-relative, or file-relative."""
+    p = Path(path)
+    if p.is_absolute():
+        return p
+    if (REPO_ROOT / p).exists() or source is None:
+        return REPO_ROOT / p
+    return source.parent / p
+
+
+def load_config(path: str | Path | None = None, overrides: dict | None = None) -> PipelineConfig:
+    """Load the defaults, merge ``path`` and ``overrides`` onto them and validate."""
+    table = load_toml(DEFAULT_CONFIG)
+    source = str(DEFAULT_CONFIG)
+    if path is not None:
+        table = merge(table, load_toml(path))
+        source = str(path)
+    if overrides:
+        table = merge(table, overrides)
+    return from_dict(PipelineConfig, table, source)
+
+
+def load_profile(path: str | Path) -> RobotProfile:
+    """Load a robot profile TOML (complete, not merged)."""
+    return from_dict(RobotProfile, load_toml(path), str(path))
+
+
+def is_profile_table(table: dict) -> bool:
+    return "joints" in table
+
+
+__all__ = ["ConfigError", "PipelineConfig", "RobotProfile", "load_config", "load_profile"]
