@@ -12,6 +12,7 @@ from controller.errors import InputError, RuntimeFailure
 # Modules that add subcommands; each exposes ``register(subparsers)``.
 COMMAND_MODULES = [
     "controller.commands.config_cmd",
+    "controller.commands.motion_tools",
 ]
 
 

@@ -147,6 +147,8 @@ class PipelineConfig:
                              f"window of {self.features.win_ms} ms")
         if self.filter.savgol.order >= self.filter.savgol.window:
             raise ValueError("filter.savgol.order must be smaller than filter.savgol.window")
+        if self.filter.savgol.window % 2 == 0:
+            raise ValueError(f"filter.savgol.window = {self.filter.savgol.window} must be odd")
 
     @property
     def rates(self) -> Rates:

@@ -20,7 +20,10 @@ from controller.rates import FRAME_RATE_HZ
 
 log = logging.getLogger(__name__)
 MOTION_HEADER = ("time", "rx", "ry", "rz")
-RATE_TOLERANCE = 0.01  # relative spread of time steps still taken as a constant rate
+# A time step may differ from the file's mean step by 2 %, or by 1.1 ms for files whose
+# timestamps are rounded to the millisecond (OpenFace writes 0.033, 0.067, 0.100, ...).
+RATE_TOLERANCE = 0.02
+TIME_ROUNDING_S = 0.0011
 
 
 def write_motion_csv(path: str | Path, motion: np.ndarray, fs: float = FRAME_RATE_HZ,
@@ -96,8 +99,8 @@ def _check_times(times: np.ndarray, lines: list[int], path: Path) -> float:
                          f"{times[i - 1]:g} (time must increase)")
     if steps.size == 0:
         return float(FRAME_RATE_HZ)
-    step = float(np.median(steps))
-    off = np.flatnonzero(np.abs(steps - step) > RATE_TOLERANCE * step)
+    step = float((times[-1] - times[0]) / (len(times) - 1))
+    off = np.flatnonzero(np.abs(steps - step) > max(RATE_TOLERANCE * step, TIME_ROUNDING_S))
     if off.size:
         i = off[0] + 1
         raise InputError(f"{path}:{lines[i]}: time step {steps[i - 1]:g} s differs from the "
@@ -155,3 +158,27 @@ def read_openface_csv(path: str | Path) -> np.ndarray:
             euler[~ok, k] = np.interp(idx[~ok], idx[ok], euler[ok, k])
     rotvec = Rotation.from_euler("XYZ", euler).as_rotvec()
     return resample_to_frame_rate(rotvec, fs)
+
+
+def read_vad_csv(path: str | Path) -> np.ndarray:
+    """Read a voice-activity CSV (``time,speaking``, 0/1) as a boolean mask at 100 Hz."""
+    path = Path(path)
+    cols, lines = _read_columns(path, ("time", "speaking"))
+    fs = _check_times(cols["time"], lines, path)
+    speaking = cols["speaking"]
+    if abs(fs - FRAME_RATE_HZ) > 1e-6 * FRAME_RATE_HZ:  # nearest sample: a mask stays 0/1
+        n_out = round(len(speaking) * FRAME_RATE_HZ / fs)
+        idx = np.round(np.arange(n_out) * fs / FRAME_RATE_HZ).astype(int)
+        speaking = speaking[np.minimum(idx, len(speaking) - 1)]
+    return speaking > 0.5
+
+
+def write_vad_csv(path: str | Path, speaking: np.ndarray, fs: float = FRAME_RATE_HZ) -> None:
+    """Write a voice-activity mask as ``time,speaking`` rows."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(("time", "speaking"))
+        for i, s in enumerate(np.asarray(speaking, dtype=bool)):
+            w.writerow([f"{i / fs:.6f}", int(s)])

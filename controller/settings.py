@@ -60,7 +60,7 @@ def _convert(value: Any, tp: Any, where: str) -> Any:
     if origin is dict:
         if not isinstance(value, dict):
             raise ConfigError(f"{where}: expected a table, got {type(value).__name__}")
-        key_tp, val_tp = args
+        val_tp = args[1]
         return types.MappingProxyType(
             {k: _convert(v, val_tp, f"{where}.{k}") for k, v in value.items()})
     if origin in (tuple, list):

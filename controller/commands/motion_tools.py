@@ -1,0 +1,144 @@
+"""``headsync filter``, ``headsync noise`` and ``headsync evaluate``: motion CSV tools."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+
+log = logging.getLogger(__name__)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from controller.config import FILTER_METHODS
+
+    p = sub.add_parser("filter", help="filter a motion CSV, or match baselines' >5 Hz power",
+                       description="Filter a motion CSV (time,rx,ry,rz) with one of the "
+                       "motion filters, or with --match-hf-of choose the moving-average window "
+                       "and Gaussian sigma whose output has the same share of power above 5 Hz "
+                       "as another file (the paper's rule).")
+    p.add_argument("input", help="motion CSV to filter")
+    p.add_argument("output", nargs="?", help="motion CSV to write (not needed with --match-hf-of)")
+    p.add_argument("--method", choices=FILTER_METHODS, default="mva")
+    p.add_argument("--config", help="pipeline config whose [filter] parameters to use")
+    p.add_argument("--mode", choices=("paper", "low-latency"), default=None,
+                   help="which autoencoder (ae) model pair to use")
+    p.add_argument("--window", type=int, help="mva/savgol window (frames)")
+    p.add_argument("--sigma", type=float, help="Gaussian sigma (frames)")
+    p.add_argument("--order", type=int, help="Savitzky–Golay polynomial order")
+    p.add_argument("--min-cutoff", type=float, help="One Euro min cutoff (Hz)")
+    p.add_argument("--beta", type=float, help="One Euro beta")
+    p.add_argument("--d-cutoff", type=float, help="One Euro derivative cutoff (Hz)")
+    p.add_argument("--match-hf-of", metavar="OTHER.csv",
+                   help="print the MVA window and Gaussian sigma matching OTHER's >5 Hz share")
+    p.add_argument("--json", action="store_true", help="with --match-hf-of: print JSON")
+    p.set_defaults(func=run_filter)
+
+    n = sub.add_parser("noise", help="add the paper's dropout or Gaussian noise to a motion CSV")
+    n.add_argument("input")
+    n.add_argument("output")
+    n.add_argument("--kind", choices=("dropout", "gaussian"), required=True)
+    n.add_argument("--seed", type=int, default=0)
+    n.add_argument("--rate", type=float, default=0.5, help="dropout: share of frames dropped")
+    n.add_argument("--window", type=int, default=50, help="dropout: block length (frames)")
+    n.add_argument("--sigma", type=float, default=0.2,
+                   help="gaussian: std in units of each axis' std (normalised data)")
+    n.set_defaults(func=run_noise)
+
+    e = sub.add_parser("evaluate", help="compare a predicted motion CSV with a reference",
+                       description="Print MSE, normalised MSE, local CCA, symmetrised KL, "
+                       "SPARC and >5 Hz power share of PREDICTION against REFERENCE.")
+    e.add_argument("reference")
+    e.add_argument("prediction")
+    e.add_argument("--vad", metavar="MASK.csv",
+                   help="voice-activity CSV (time,speaking): evaluate speaking regions only")
+    e.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    e.set_defaults(func=run_evaluate)
+
+
+def _filter_overrides(args: argparse.Namespace) -> dict:
+    table: dict = {}
+    pairs = {"mva": {"window": args.window}, "gaussian": {"sigma": args.sigma},
+             "savgol": {"window": args.window, "order": args.order},
+             "one_euro": {"min_cutoff_hz": args.min_cutoff, "beta": args.beta,
+                          "d_cutoff_hz": args.d_cutoff}}
+    for method, params in pairs.items():
+        given = {k: v for k, v in params.items() if v is not None}
+        if given and method == args.method:
+            table[method] = given
+    return {"filter": {"method": args.method, **table}}
+
+
+def run_filter(args: argparse.Namespace) -> int:
+    from controller.config import load_config
+    from controller.errors import InputError
+    from controller.filters import make_filter
+    from controller.motion_io import read_motion_csv, write_motion_csv
+
+    motion = read_motion_csv(args.input)
+    if args.match_hf_of:
+        from controller.filters.matching import match_hf_share
+        from controller.metrics import hf_power_share
+
+        target = hf_power_share(read_motion_csv(args.match_hf_of))
+        m = match_hf_share(motion, target)
+        if args.json:
+            print(json.dumps(m.__dict__, indent=2))
+        else:
+            print(f"target share of power above 5 Hz: {m.target_share:.5f} "
+                  f"({args.match_hf_of})")
+            print(f"moving average: window {m.mva_window} frames (share {m.mva_share:.5f})")
+            print(f"Gaussian:       sigma {m.gaussian_sigma:g} frames "
+                  f"(share {m.gaussian_share:.5f})")
+        return 0
+    if not args.output:
+        raise InputError("OUTPUT is required unless --match-hf-of is given")
+    cfg = load_config(args.config, overrides=_filter_overrides(args))
+    stage = make_filter(cfg, args.method, args.mode)
+    write_motion_csv(args.output, stage.offline(motion))
+    log.info("%s: %d frames, look-ahead %d frames", args.method, len(motion),
+             stage.latency_frames)
+    return 0
+
+
+def run_noise(args: argparse.Namespace) -> int:
+    from controller.errors import InputError
+    from controller.motion_io import read_motion_csv, write_motion_csv
+    from controller.noise import add_noise
+
+    motion = read_motion_csv(args.input)
+    params = ({"rate": args.rate, "window": args.window} if args.kind == "dropout"
+              else {"sigma": args.sigma})
+    try:
+        noisy = add_noise(args.kind, motion, args.seed, **params)
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
+    write_motion_csv(args.output, noisy)
+    return 0
+
+
+def run_evaluate(args: argparse.Namespace) -> int:
+    from controller.errors import InputError
+    from controller.metrics import evaluate
+    from controller.motion_io import read_motion_csv, read_vad_csv
+    from controller.rates import FRAME_RATE_HZ
+
+    ref = read_motion_csv(args.reference)
+    pred = read_motion_csv(args.prediction)
+    if abs(len(ref) - len(pred)) > FRAME_RATE_HZ:
+        raise InputError(f"{args.prediction}: {len(pred)} frames, but {args.reference} has "
+                         f"{len(ref)} (differ by more than 1 s)")
+    n = min(len(ref), len(pred))
+    vad = read_vad_csv(args.vad)[:n] if args.vad else None
+    try:
+        result = evaluate(ref[:n], pred[:n], vad)
+    except ValueError as exc:
+        raise InputError(f"{args.vad}: {exc}") from None
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        width = max(len(k) for k in result)
+        for k, v in result.items():
+            print(f"{k.ljust(width)}  {v:.6g}" if isinstance(v, float) else
+                  f"{k.ljust(width)}  {v}")
+    return 0

@@ -1,0 +1,21 @@
+"""Small generators of realistic test signals, shared by tests."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def head_motion(seconds: float = 10.0, fs: float = 100.0, seed: int = 0) -> np.ndarray:
+    """Smooth head-like rotation vectors (rad): slow drift plus nods and shakes of a few
+    degrees, shape (n, 3)."""
+    rng = np.random.default_rng(seed)
+    n = int(seconds * fs)
+    t = np.arange(n) / fs
+    out = np.zeros((n, 3))
+    for axis, amp in enumerate((0.05, 0.06, 0.03)):
+        for _ in range(int(seconds)):
+            centre, width = rng.uniform(0, seconds), rng.uniform(0.15, 0.4)
+            out[:, axis] += rng.uniform(-amp, amp) * np.exp(-0.5 * ((t - centre) / width) ** 2)
+        out[:, axis] += 0.3 * amp * np.sin(2 * np.pi * rng.uniform(0.05, 0.2) * t
+                                           + rng.uniform(0, 6.28))
+    return out
