@@ -20,14 +20,12 @@ from controller.metrics import (
     symmetrised_kl,
 )
 
-VECTORS = Path(__file__).resolve().parents[2] / "shared" / "reference" / "sparc_vectors.json"
-if not VECTORS.exists():  # CI lays shared/ beside the clone
-    VECTORS = Path(__file__).resolve().parents[1].parent / "shared/reference/sparc_vectors.json"
+# A copy of shared/reference/sparc_vectors.json: inputs and the values the authors'
+# reference implementation gives for them.
+VECTORS = Path(__file__).resolve().parent / "data" / "sparc_vectors.json"
 
 
 def reference_vectors():
-    if not VECTORS.exists():
-        pytest.fail(f"reference SPARC vectors not found at {VECTORS}")
     return json.loads(VECTORS.read_text())["vectors"]
 
 
