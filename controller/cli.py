@@ -11,8 +11,16 @@ from controller.errors import InputError, RuntimeFailure
 
 # Modules that add subcommands; each exposes ``register(subparsers)``.
 COMMAND_MODULES = [
+    "sim.commands",
     "controller.commands.config_cmd",
+    "controller.commands.corpus_cmd",
     "controller.commands.motion_tools",
+    "firmware_bridge.commands_servo",
+    "firmware_bridge.commands_emulate",
+    "controller.commands.run",
+    "controller.commands.telemetry_cmd",
+    "controller.commands.predict",
+    "controller.commands.train_cmd",
 ]
 
 

@@ -104,6 +104,8 @@ class IdleConfig:
     amplitude_rad: float = field(0.02, range=(0.0, 0.2))
     period_s: float = field(6.0, range=(0.5, 60.0))
     silence_s: float = field(1.0, range=(0.0, 30.0), doc="silence before idle motion fades in")
+    speech_threshold_db: float = field(-45.0, range=(-100.0, 0.0),
+                                       doc="frame log energy (dB) above this counts as speech")
 
 
 @dataclass(frozen=True)
@@ -127,6 +129,8 @@ class RuntimeConfig:
     ramp_s: float = field(1.0, range=(0.0, 10.0))
     telemetry: str = field("", doc="telemetry file; empty = none")
     status_interval_s: float = field(0.5, range=(0.05, 60.0))
+    latency_margin_ms: float = field(5.0, range=(0.0, 500.0),
+                                     doc="presentation delay beyond look-ahead + one block")
 
 
 @dataclass(frozen=True)

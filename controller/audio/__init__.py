@@ -1,0 +1,51 @@
+"""Audio input for the controller: microphone, WAV file and text-to-speech sources behind one
+interface (:class:`AudioSource` yielding :class:`AudioBlock`), input conditioning, resampling
+and audio-synchronous playback.
+
+``open_input(spec)`` turns a ``--input`` value into a source: ``mic``, ``FILE.wav`` or
+``tts:TEXT`` (``tts:VOICE:TEXT`` is not parsed; use :class:`TtsSource` for a voice).
+sounddevice is imported only by the microphone and the player.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from controller.audio.base import AudioBlock, AudioSource, ConditionedSource, SourceStats
+from controller.audio.conditioning import InputConditioner, condition
+from controller.audio.wav import WavInfo, WavSource, load_wav
+from controller.config import AudioConfig
+from controller.errors import InputError
+
+
+def open_input(spec: str, cfg: AudioConfig | None = None, realtime: bool = True,
+               voice: str = "en-us") -> AudioSource:
+    """Make the audio source named by a ``--input`` value.
+
+    Args:
+        spec: ``"mic"`` (the configured device), ``"tts:some text"`` or a WAV path.
+        cfg: audio settings (block length, queue, device); defaults if None.
+        realtime: pace files and speech in real time (a microphone always is).
+        voice: espeak-ng voice for ``tts:``.
+
+    Raises:
+        InputError: a missing or unreadable file, an unknown device or voice, empty text.
+        RuntimeFailure: PortAudio or espeak-ng missing.
+    """
+    cfg = cfg or AudioConfig()
+    if spec == "mic":
+        from controller.audio.mic import MicSource
+
+        return MicSource(cfg.device, block_ms=cfg.block_ms, queue_blocks=cfg.queue_blocks)
+    if spec.startswith("tts:"):
+        from controller.audio.tts import TtsSource
+
+        return TtsSource(spec[4:], voice=voice, realtime=realtime, block_ms=cfg.block_ms)
+    path = Path(spec)
+    if not path.exists():
+        raise InputError(f"--input {spec!r}: no such file (expected mic, FILE.wav or tts:TEXT)")
+    return WavSource(path, realtime=realtime, block_ms=cfg.block_ms)
+
+
+__all__ = ["AudioBlock", "AudioSource", "ConditionedSource", "InputConditioner", "SourceStats",
+           "WavInfo", "WavSource", "condition", "load_wav", "open_input"]

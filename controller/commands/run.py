@@ -1,0 +1,142 @@
+"""``headsync run``: drive a head from live audio (microphone, WAV file or text-to-speech).
+
+Everything that can be wrong with the user's input (config, profile, models, audio file,
+telemetry path, device) is checked before the head is touched: a bad config never moves a
+servo. See :mod:`controller.runtime` for the control loop.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+log = logging.getLogger(__name__)
+
+INPUT_HELP = ('"mic" (default microphone, or audio.device), a WAV file (played in real '
+              'time; the run ends with the file), or tts:"text" (espeak-ng)')
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "run", help="move a head from live audio",
+        description="Run the streaming pipeline on live audio and send joint targets to a head "
+                    "at 100 Hz. Ctrl-C or SIGTERM ramps the head to neutral and stops it.")
+    p.add_argument("--config", default=None, help="pipeline config TOML (default: the shipped "
+                   "config/default.toml)")
+    p.add_argument("--backend", choices=("dynamixel", "mujoco", "dry-run"), default=None,
+                   help="head backend (default: runtime.backend)")
+    p.add_argument("--port", default=None, help="serial port for dynamixel (default: the "
+                   "profile's); for dry-run, a CSV file that records every target")
+    p.add_argument("--profile", default=None, help="robot profile TOML (default: "
+                   "runtime.profile)")
+    p.add_argument("--input", default="mic", help=INPUT_HELP)
+    p.add_argument("--mode", choices=("paper", "low-latency"), default=None,
+                   help="model pair (default: the config's mode)")
+    p.add_argument("--filter", default=None, help="motion filter: ae, mva, gaussian, savgol, "
+                   "one_euro or none (default: filter.method)")
+    p.add_argument("--telemetry", default=None, help="telemetry CSV to record (default: "
+                   "runtime.telemetry; empty = none)")
+    p.add_argument("--summary-json", default=None, help="write a JSON summary here at exit")
+    p.add_argument("--play-audio", action="store_true", help="play the input on the default "
+                   "output device, delayed by the pipeline latency so sound and motion align")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop after S seconds of streaming")
+    p.add_argument("--quiet", action="store_true", help="no live status line")
+    p.set_defaults(func=run)
+
+
+def _overrides(args: argparse.Namespace) -> dict:
+    over: dict = {}
+    runtime: dict = {}
+    if args.mode is not None:
+        over["mode"] = args.mode
+    if args.filter is not None:
+        over["filter"] = {"method": args.filter}
+    if args.backend is not None:
+        runtime["backend"] = args.backend
+    if args.profile is not None:
+        runtime["profile"] = args.profile
+    if args.telemetry is not None:
+        runtime["telemetry"] = args.telemetry
+    if runtime:
+        over["runtime"] = runtime
+    return over
+
+
+def open_input(spec: str, config, realtime: bool = True):
+    """The audio source named by ``--input``: ``mic``, ``tts:TEXT`` or a WAV path.
+
+    Raises:
+        InputError: a missing or unreadable WAV file, empty TTS text.
+    """
+    from pathlib import Path
+
+    from controller.errors import InputError
+
+    if spec == "mic":
+        from controller.audio import MicSource
+
+        return MicSource(config.audio)
+    if spec.startswith("tts:"):
+        from controller.audio.tts import TtsSource
+
+        text = spec[4:].strip()
+        if not text:
+            raise InputError('--input tts: needs text, e.g. --input tts:"hello there"')
+        return TtsSource(text, realtime=realtime, block_ms=config.audio.block_ms)
+    from controller.audio.wav import WavSource
+
+    path = Path(spec)
+    if not path.is_file():
+        raise InputError(f"--input {spec}: no such file (use mic, a WAV file or tts:\"text\")")
+    return WavSource(path, realtime=realtime, block_ms=config.audio.block_ms)
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+
+    from controller.config import load_config, load_profile, resolve_path
+    from controller.driver import make_driver
+    from controller.errors import InputError
+    from controller.pipeline import build_pipeline
+    from controller.runtime import Runtime
+    from controller.status import StatusLine
+
+    if args.duration is not None and not args.duration > 0:
+        raise InputError(f"--duration {args.duration}: must be > 0 seconds")
+    config = load_config(args.config, _overrides(args))
+    profile_path = resolve_path(config.runtime.profile)
+    profile = load_profile(profile_path)
+    mode = config.mode
+    pipeline = build_pipeline(config, mode, profile=profile)
+    source = open_input(args.input, config)
+    player = None
+    try:
+        if args.play_audio:
+            from controller.audio import DelayedPlayer
+
+            player = DelayedPlayer(delay_s=0.0)
+        driver = make_driver(config.runtime.backend, profile, config, args.port)
+        meta = {"mode": mode, "backend": config.runtime.backend, "input": args.input,
+                "filter": config.filter.method, "profile": profile.name,
+                "config": args.config or "default"}
+        runtime = Runtime(config, profile, driver, pipeline, source, meta=meta,
+                          telemetry_path=config.runtime.telemetry or None,
+                          summary_path=args.summary_json, player=player,
+                          duration_s=args.duration, status=StatusLine(enabled=not args.quiet))
+        if player is not None:
+            player.delay_s = runtime.delay_s
+    except BaseException:
+        source.close()
+        if player is not None:
+            player.close()
+        raise
+    log.info("%s mode, %s filter, look-ahead %.1f ms (%s), presentation delay %.1f ms",
+             mode, config.filter.method, runtime.lookahead_ms,
+             ", ".join(f"{k} {v:g}" for k, v in runtime.breakdown.items()),
+             runtime.delay_s * 1e3)
+    summary = runtime.run()
+    lat = summary["latency_ms"]
+    print(json.dumps({k: summary[k] for k in ("frames", "late_frames", "lookahead_ms",
+                                              "bus_errors", "stopped_by")} | {"latency_ms": lat}))
+    return 0

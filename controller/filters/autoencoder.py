@@ -1,0 +1,220 @@
+"""The paper's post-filter: a denoising autoencoder over motion windows, joined by overlap-add.
+
+Windows of ``W = window_frames`` rows start every ``hop_frames`` frames on a grid anchored at
+frame 0 (window k covers frames ``k*hop ... k*hop + W - 1``). The model reconstructs each
+window; only rows ``[keep_start, keep_stop)`` of the reconstruction are used, each weighted
+by a Hann shape over the kept rows plus a small floor, and frame t's output is
+``sum_k w * y_k(t) / sum_k w`` over the windows whose kept rows contain t (COMMON.md,
+"postfilter contract"). Every window whose kept rows touch ``[0, n)`` is computed; where a
+window reaches before the first or past the last frame, the sequence is extended by repeating
+that frame (edge padding), so the first and last windows are full.
+
+Weights: with ``L = keep_stop - keep_start`` kept rows, row i gets
+``0.5 - 0.5*cos(2*pi*(i + 0.5)/L) + WEIGHT_FLOOR``. In paper mode (W = 50, hop 25, all rows
+kept) the Hann parts of the two windows over a frame sum to exactly 1, so the floor only
+matters at the ends; with hop = L (the low-latency layout, hop 4 keep 44..48) each frame is
+covered by exactly one window.
+
+Look-ahead: frame t is final once the last window whose kept rows contain t is complete,
+which is ``W - 1 - keep_start`` frames later (49 frames = 490 ms in paper mode, 5 frames in
+the low-latency layout).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+
+from controller.inference import MOTION_DIM, OnnxModel, load_postfilter
+
+if TYPE_CHECKING:
+    from controller.config import PipelineConfig
+
+# Keeps every weight positive, so a frame covered only by a window edge still gets a
+# well-defined output (the contract's "small floor so weights never vanish").
+WEIGHT_FLOOR = 1e-3
+# Offline work in blocks of windows bounds memory on long inputs; results do not depend on it.
+_OFFLINE_BLOCK_WINDOWS = 4096
+
+
+def overlap_weights(keep_rows: int) -> np.ndarray:
+    """Hann-shaped weights over ``keep_rows`` kept rows, never zero."""
+    i = np.arange(keep_rows)
+    return 0.5 - 0.5 * np.cos(2.0 * np.pi * (i + 0.5) / keep_rows) + WEIGHT_FLOOR
+
+
+class AutoencoderFilter:
+    """Streaming and offline autoencoder post-filter on (n, 3) rotation vectors.
+
+    Args:
+        model: a post-filter :class:`~controller.inference.OnnxModel` (its card gives window,
+            hop, kept rows and normalisation).
+    """
+
+    def __init__(self, model: OnnxModel) -> None:
+        card = model.card
+        if card.kind != "postfilter":
+            raise ValueError(f"{model.path}: a {card.kind} model cannot be the post-filter")
+        self.model = model
+        self.name = f"ae({model.path.name})"
+        self.window = card.window_frames
+        self.hop = card.hop_frames
+        self.keep_start = card.keep_start
+        self.keep_stop = card.keep_stop
+        self.latency_frames = self.window - 1 - self.keep_start
+        self.weights = overlap_weights(self.keep_stop - self.keep_start)
+        # First window whose kept rows reach frame 0: k*hop + keep_stop - 1 >= 0.
+        self._k_first = -((self.keep_stop - 1) // self.hop)
+        self._in_mean = card.input_mean.astype(np.float32)
+        self._in_scale = (1.0 / card.input_std).astype(np.float32)
+        self._out_mean = card.output_mean
+        self._out_std = card.output_std
+        self._reset()
+
+    @classmethod
+    def from_config(cls, cfg: PipelineConfig, mode: str | None = None) -> AutoencoderFilter:
+        """The post-filter model of ``mode`` (default ``cfg.mode``) from ``cfg.models``.
+
+        Raises:
+            InputError: the model or its card is missing or invalid.
+        """
+        return cls(load_postfilter(cfg, mode))
+
+    # --- shared pieces ---------------------------------------------------------------------
+
+    def _normalise(self, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float32)
+        if x.ndim != 2 or x.shape[1] != MOTION_DIM:
+            raise ValueError(f"post-filter input must have shape (n, 3), got {x.shape}")
+        return (x - self._in_mean) * self._in_scale
+
+    def _reconstruct(self, frames: np.ndarray, count: int) -> np.ndarray:
+        """Kept rows (count, L, 3), de-normalised, of ``count`` windows over ``frames``.
+
+        ``frames`` are normalised rows starting at the first window's first frame.
+        """
+        flat = np.ascontiguousarray(frames).reshape(-1)
+        # Window k is the flat run of W*3 values starting at row k*hop: one strided view.
+        windows = sliding_window_view(flat, self.window * MOTION_DIM)[:: self.hop * MOTION_DIM]
+        y = self.model.run(np.ascontiguousarray(windows[:count]))
+        y = y.reshape(count, self.window, MOTION_DIM)[:, self.keep_start:self.keep_stop]
+        return y.astype(np.float64) * self._out_std + self._out_mean
+
+    # --- streaming -------------------------------------------------------------------------
+
+    def _reset(self) -> None:
+        self._buf: np.ndarray | None = None  # normalised rows from frame self._buf_start on
+        self._buf_start = 0
+        self._next_k = self._k_first
+        self._n_in = 0
+        self._n_out = 0
+        # Overlap-add sums for frames self._n_out, self._n_out + 1, ...
+        self._num = np.zeros((0, MOTION_DIM))
+        self._den = np.zeros(0)
+
+    def _add_windows(self, k_stop: int, n_total: int | None) -> None:
+        """Reconstruct windows ``_next_k .. k_stop - 1`` and add their kept rows."""
+        count = k_stop - self._next_k
+        if count <= 0:
+            return
+        first = self._next_k * self.hop - self._buf_start
+        span = (count - 1) * self.hop + self.window
+        kept = self._reconstruct(self._buf[first: first + span], count)
+        keep_len = self.keep_stop - self.keep_start
+        frames = (self._next_k + np.arange(count))[:, None] * self.hop + self.keep_start \
+            + np.arange(keep_len)[None, :]
+        upper = frames.max() + 1 if n_total is None else n_total
+        valid = (frames >= 0) & (frames < upper)
+        grow = upper - self._n_out - len(self._den)
+        if grow > 0:
+            self._num = np.concatenate([self._num, np.zeros((grow, MOTION_DIM))])
+            self._den = np.concatenate([self._den, np.zeros(grow)])
+        idx = frames[valid] - self._n_out
+        w = np.broadcast_to(self.weights, frames.shape)[valid]
+        np.add.at(self._num, idx, kept[valid] * w[:, None])
+        np.add.at(self._den, idx, w)
+        self._next_k = k_stop
+
+    def _emit(self, stop: int) -> np.ndarray:
+        count = stop - self._n_out
+        if count <= 0:
+            return np.empty((0, MOTION_DIM))
+        out = self._num[:count] / self._den[:count, None]
+        self._num = self._num[count:]
+        self._den = self._den[count:]
+        self._n_out = stop
+        # Rows before the next window's first frame are never needed again.
+        drop = self._next_k * self.hop - self._buf_start
+        if drop > 0:
+            self._buf = self._buf[drop:]
+            self._buf_start += drop
+        return out
+
+    def push(self, chunk: np.ndarray) -> np.ndarray:
+        """Consume motion rows (n, 3); return the filtered rows now final."""
+        z = self._normalise(chunk)
+        if len(z) == 0:
+            return np.empty((0, MOTION_DIM))
+        if self._buf is None:
+            # Edge padding at the start: frames before 0 repeat frame 0.
+            self._buf_start = min(0, self._k_first * self.hop)
+            self._buf = np.repeat(z[:1], -self._buf_start, axis=0)
+        self._buf = np.concatenate([self._buf, z], axis=0)
+        self._n_in += len(z)
+        # Window k is complete once its last frame k*hop + W - 1 has arrived.
+        k_stop = (self._n_in - self.window) // self.hop + 1
+        self._add_windows(k_stop, None)
+        # Frames before the next window's first kept row get no more contributions.
+        final = min(self._n_in, self._next_k * self.hop + self.keep_start)
+        return self._emit(final)
+
+    def flush(self) -> np.ndarray:
+        """Edge-pad the end, return the remaining rows and reset for a new stream."""
+        if self._buf is None:
+            self._reset()
+            return np.empty((0, MOTION_DIM))
+        n = self._n_in
+        # Last window whose kept rows reach frame n - 1.
+        k_stop = (n - 1 - self.keep_start) // self.hop + 1
+        need = (k_stop - 1) * self.hop + self.window - self._buf_start
+        if need > len(self._buf):
+            pad = np.repeat(self._buf[-1:], need - len(self._buf), axis=0)
+            self._buf = np.concatenate([self._buf, pad], axis=0)
+        self._add_windows(k_stop, n)
+        out = self._emit(n)
+        self._reset()
+        return out
+
+    # --- offline ---------------------------------------------------------------------------
+
+    def offline(self, x: np.ndarray) -> np.ndarray:
+        """The offline twin: filter a whole (n, 3) array at once."""
+        z = self._normalise(x)
+        n = len(z)
+        if n == 0:
+            return np.empty((0, MOTION_DIM))
+        k0 = self._k_first
+        k1 = (n - 1 - self.keep_start) // self.hop + 1  # one past the last window
+        lo = k0 * self.hop
+        hi = (k1 - 1) * self.hop + self.window
+        padded = np.pad(z, ((max(0, -lo), max(0, hi - n)), (0, 0)), mode="edge")
+        keep_len = self.keep_stop - self.keep_start
+        # Overlap-add on a frame axis that starts at window k0's first kept row.
+        base = lo + self.keep_start
+        num = np.zeros(((k1 - k0 - 1) * self.hop + keep_len, MOTION_DIM))
+        den = np.zeros(len(num))
+        for b in range(0, k1 - k0, _OFFLINE_BLOCK_WINDOWS):
+            count = min(_OFFLINE_BLOCK_WINDOWS, k1 - k0 - b)
+            kept = self._reconstruct(padded[b * self.hop:], count)
+            for i in range(keep_len):
+                # Row i of windows b, b+1, ... lands on frames hop apart: one strided slice.
+                sl = slice(b * self.hop + i, b * self.hop + i + count * self.hop, self.hop)
+                num[sl] += self.weights[i] * kept[:, i]
+                den[sl] += self.weights[i]
+        start = -base
+        return num[start:start + n] / den[start:start + n, None]
+
+
+__all__ = ["WEIGHT_FLOOR", "AutoencoderFilter", "overlap_weights"]

@@ -1,0 +1,267 @@
+"""Head rotation (rotation vector) -> neck joint targets (pan, tilt, roll), with safety limits.
+
+The neck is a serial chain: pan turns about the base's vertical axis, tilt about the lateral
+axis carried by pan, roll about the frontal axis carried by tilt. In the head frame of
+DESIGN.md (x lateral = pitch, y vertical = yaw, z frontal = roll) the chain's orientation is
+
+    R = R_y(pan) @ R_x(tilt) @ R_z(roll),
+
+which is scipy's *intrinsic* Euler sequence "YXZ" (upper case = rotations about the moving
+axes), so ``Rotation.from_rotvec(r).as_euler("YXZ")`` returns exactly (pan, tilt, roll) and
+``Rotation.from_euler("YXZ", [pan, tilt, roll])`` is the forward kinematics. Decomposing
+instead of reading rx/ry/rz as joint angles matters once two axes move together: a nod during
+a turn is not a pure tilt in joint space.
+
+Per joint, in this order:
+
+1. ``angle = gain * euler_angle + offset_rad + neutral_rad`` (gain may be negative to flip a
+   direction; ``neutral_rad`` from the robot profile is the rest pose, so zero motion maps to
+   neutral + offset);
+2. plus the idle motion (below);
+3. clipped to the joint's ``[min_rad, max_rad]`` from the profile;
+4. a rate limiter: speed <= min(mapping.max_velocity_rad_s, joint max_velocity_rad_s),
+   acceleration <= mapping.max_acceleration_rad_s2, and never faster towards a joint limit
+   than it can brake before reaching it. Motion inside the limits passes unchanged,
+   bit for bit. When a target jumps, the output accelerates towards it and brakes in time
+   (the catch-up speed is capped so that it can still stop within the remaining distance),
+   so a step is reached without ringing (overshoot below 1 mrad at the default limits).
+
+Idle motion: a slow, small sway of the three joints (two incommensurate sinusoids each,
+peak <= ``idle.amplitude_rad``, base period ``idle.period_s``). It fades in over
+``IDLE_FADE_IN_S`` once no speech has been seen for ``idle.silence_s``, and fades out over
+``IDLE_FADE_OUT_S`` as soon as speech resumes, driven by a per-frame speaking flag (the
+pipeline derives it from the MFCC frame energy). The sway's phase is the frame index, so
+streaming and offline agree exactly.
+
+The mapper is a streaming stage with no look-ahead (``latency_frames = 0``) and an offline
+twin; its state (position, velocity, silence counter) carries across pushes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from controller.config import JOINTS, MappingConfig, RobotProfile
+from controller.rates import FRAME_RATE_HZ
+
+EULER_SEQUENCE = "YXZ"  # intrinsic: pan (y), then tilt (x'), then roll (z'')
+IDLE_FADE_IN_S = 1.5   # idle sway eases in slowly: a sudden start would look like a twitch
+IDLE_FADE_OUT_S = 0.3  # and gets out of the way quickly when speech-driven motion returns
+# Idle sway per joint: (relative amplitude, period as a multiple of period_s, phase) of two
+# sinusoids. Incommensurate periods (golden ratio) keep the pattern from visibly repeating;
+# relative amplitudes of each joint sum to <= 1, so the peak stays within amplitude_rad.
+_IDLE_TERMS = {
+    "pan": ((0.6, 1.0, 0.0), (0.4, 1.618, 1.3)),
+    "tilt": ((0.5, 0.77, 2.1), (0.3, 1.31, 0.4)),
+    "roll": ((0.35, 1.17, 4.0), (0.25, 0.63, 2.7)),
+}
+
+
+def brake_speed(distance: float, a_dt: float, inv_a_dt2: float) -> float:
+    """The highest speed from which whole 10 ms steps of deceleration stop within ``distance``.
+
+    Moving at ``m * a*dt`` and then slowing by ``a*dt`` per step covers
+    ``a*dt^2 * (K + 1) * (m - K/2)`` with ``K = floor(m)`` (the current step included); this
+    inverts that, so a state on the curve stays on it step after step and stops exactly at
+    ``distance`` with no step decelerating by more than ``a*dt``.
+
+    Args:
+        distance: remaining distance (rad), >= 0.
+        a_dt: acceleration limit times the step (rad/s per step).
+        inv_a_dt2: 1 / (a * dt^2).
+    """
+    u = max(0.0, distance) * inv_a_dt2
+    k = math.floor((math.sqrt(1.0 + 8.0 * u) - 1.0) / 2.0)  # largest K with K(K+1)/2 <= u
+    if (k + 1) * (k + 2) / 2.0 <= u:
+        k += 1
+    elif k * (k + 1) / 2.0 > u:
+        k -= 1
+    return a_dt * min(u / (k + 1) + k / 2.0, k + 1.0)
+
+
+def rotvec_to_joints(rotvec: np.ndarray) -> np.ndarray:
+    """Decompose rotation vectors (n, 3) into the chain's (pan, tilt, roll) angles (n, 3)."""
+    r = np.asarray(rotvec, dtype=float).reshape(-1, 3)
+    if len(r) == 0:
+        return np.empty((0, 3))
+    return Rotation.from_rotvec(r).as_euler(EULER_SEQUENCE)
+
+
+def joints_to_rotvec(joints: np.ndarray) -> np.ndarray:
+    """Forward kinematics of the chain: (pan, tilt, roll) angles (n, 3) -> rotation vectors."""
+    j = np.asarray(joints, dtype=float).reshape(-1, 3)
+    if len(j) == 0:
+        return np.empty((0, 3))
+    return Rotation.from_euler(EULER_SEQUENCE, j).as_rotvec()
+
+
+class HeadMapper:
+    """Rotation vectors (n, 3) -> joint targets (n, 3) in the order pan, tilt, roll (radians).
+
+    Args:
+        mapping: gains, offsets, rate limits and idle settings.
+        profile: the robot's joints (limits, neutral pose, per-joint speed limit).
+        rate_hz: frame rate of the input (100 Hz).
+    """
+
+    latency_frames = 0
+
+    def __init__(self, mapping: MappingConfig, profile: RobotProfile,
+                 rate_hz: float = FRAME_RATE_HZ) -> None:
+        self.mapping = mapping
+        self.profile = profile
+        self.dt = 1.0 / rate_hz
+        joints = [profile.joint(name) for name in JOINTS]
+        per_joint = [getattr(mapping, name) for name in JOINTS]
+        self.gain = np.array([m.gain for m in per_joint])
+        self.base = np.array([m.offset_rad + j.neutral_rad for m, j in
+                              zip(per_joint, joints, strict=True)])
+        self.lo = np.array([j.min_rad for j in joints])
+        self.hi = np.array([j.max_rad for j in joints])
+        self.v_max = np.array([min(mapping.max_velocity_rad_s, j.max_velocity_rad_s)
+                               for j in joints])
+        self.a_max = float(mapping.max_acceleration_rad_s2)
+        self.neutral_pose = np.clip(self.base, self.lo, self.hi)
+        idle = mapping.idle
+        self.idle_enabled = bool(idle.enabled and idle.amplitude_rad > 0)
+        self._silence_frames = round(idle.silence_s * rate_hz)
+        self._fade_in_step = self.dt / IDLE_FADE_IN_S
+        self._fade_out_step = self.dt / IDLE_FADE_OUT_S
+        # (3, terms) amplitude, angular frequency per frame and phase of the idle sinusoids.
+        self._idle_amp = np.array([[a * idle.amplitude_rad for a, _, _ in _IDLE_TERMS[n]]
+                                   for n in JOINTS])
+        self._idle_omega = np.array([[2 * math.pi * self.dt / (p * idle.period_s)
+                                      for _, p, _ in _IDLE_TERMS[n]] for n in JOINTS])
+        self._idle_phase = np.array([[ph for _, _, ph in _IDLE_TERMS[n]] for n in JOINTS])
+        self.reset()
+
+    def reset(self, pose: Sequence[float] | np.ndarray | None = None) -> None:
+        """Start a new stream at rest in ``pose`` (default: the neutral pose)."""
+        start = self.neutral_pose if pose is None else np.clip(
+            np.asarray(pose, dtype=float), self.lo, self.hi)
+        self._y = [float(v) for v in start]        # last output per joint
+        self._v = [0.0, 0.0, 0.0]                  # last output velocity
+        self._x_prev = list(self._y)               # last (clipped) target
+        self._frame = 0                            # frames seen: the idle sway's clock
+        self._silent = 0                           # consecutive frames without speech
+        self._fade = 0.0                           # idle envelope before easing, 0..1
+        self.last_idle = np.empty((0, 3))          # idle offsets added by the last push
+
+    # --- pieces ----------------------------------------------------------------------------
+
+    def targets(self, rotvec: np.ndarray) -> np.ndarray:
+        """Joint angles after gain, offset and neutral pose, before idle and limits."""
+        return rotvec_to_joints(rotvec) * self.gain + self.base
+
+    def _idle(self, n: int, speaking: np.ndarray) -> np.ndarray:
+        """Idle offsets (n, 3) for the next n frames; advances the silence state."""
+        if not self.idle_enabled:
+            return np.zeros((n, 3))
+        env = np.empty(n)
+        silent, fade = self._silent, self._fade
+        need, up, down = self._silence_frames, self._fade_in_step, self._fade_out_step
+        for i in range(n):
+            if speaking[i]:
+                silent = 0
+                fade = max(0.0, fade - down)
+            else:
+                silent += 1
+                fade = min(1.0, fade + up) if silent >= need else max(0.0, fade - down)
+            env[i] = fade
+        self._silent, self._fade = silent, fade
+        env = env * env * (3.0 - 2.0 * env)  # smoothstep: no kink at the start or the end
+        t = (self._frame + np.arange(n))[:, None, None]
+        sway = (self._idle_amp * np.sin(self._idle_omega * t + self._idle_phase)).sum(axis=2)
+        return sway * env[:, None]
+
+    def _limit(self, x: np.ndarray) -> np.ndarray:
+        """The rate limiter over targets x (n, 3) already inside the joint limits."""
+        out = np.empty_like(x)
+        dt, a_dt = self.dt, self.a_max * self.dt
+        inv_a_dt2 = 1.0 / (self.a_max * dt * dt)
+        half_inv_a = 0.5 / self.a_max
+        for j in range(3):
+            y, v, xp = self._y[j], self._v[j], self._x_prev[j]
+            vmax, lo, hi = float(self.v_max[j]), float(self.lo[j]), float(self.hi[j])
+            res = []
+            for xt in x[:, j].tolist():
+                lag = xp - y
+                v_cmd = (xt - y) / dt
+                if lag != 0.0:
+                    # Catch up with a lagging output no faster than it can brake again, so
+                    # a step ends without overshoot or ringing.
+                    cap = brake_speed(abs(lag), a_dt, inv_a_dt2)
+                    catch = lag / dt
+                    if abs(catch) > cap:
+                        v_cmd = (xt - xp) / dt + math.copysign(cap, lag)
+                v_new = v_cmd
+                if v_new > v + a_dt:
+                    v_new = v + a_dt
+                elif v_new < v - a_dt:
+                    v_new = v - a_dt
+                if v_new > vmax:
+                    v_new = vmax
+                elif v_new < -vmax:
+                    v_new = -vmax
+                # Never approach a joint limit faster than it can brake before it, so the
+                # limit is met without an infinite deceleration. (Cheap test first: the
+                # stopping distance is below v^2 / 2a + |v| dt.)
+                if v_new > 0.0 and hi - y < v_new * (v_new * half_inv_a + dt):
+                    v_new = min(v_new, brake_speed(hi - y, a_dt, inv_a_dt2))
+                elif v_new < 0.0 and y - lo < -v_new * (-v_new * half_inv_a + dt):
+                    v_new = max(v_new, -brake_speed(y - lo, a_dt, inv_a_dt2))
+                if v_new == v_cmd and (xt - y) / dt == v_cmd:
+                    y_new = xt  # inside every limit: pass the target through exactly
+                else:
+                    y_new = min(hi, max(lo, y + v_new * dt))
+                    v_new = (y_new - y) / dt
+                res.append(y_new)
+                y, v, xp = y_new, v_new, xt
+            out[:, j] = res
+            self._y[j], self._v[j], self._x_prev[j] = y, v, xp
+        return out
+
+    # --- stage interface -------------------------------------------------------------------
+
+    def push(self, chunk: np.ndarray, speaking: np.ndarray | None = None) -> np.ndarray:
+        """Map rotation vectors (n, 3) to joint targets (n, 3).
+
+        Args:
+            chunk: rotation vectors, one row per 10 ms frame.
+            speaking: per-frame speech flag (n,); ``None`` = speaking (no idle motion).
+
+        Returns:
+            (n, 3) joint targets pan, tilt, roll in radians.
+        """
+        rotvec = np.asarray(chunk, dtype=float)
+        if rotvec.ndim != 2 or rotvec.shape[1] != 3:
+            raise ValueError(f"mapper input must have shape (n, 3), got {rotvec.shape}")
+        n = len(rotvec)
+        if n == 0:
+            self.last_idle = np.empty((0, 3))
+            return np.empty((0, 3))
+        flags = np.ones(n, bool) if speaking is None else np.asarray(speaking, bool)
+        if flags.shape != (n,):
+            raise ValueError(f"speaking flags must have shape ({n},), got {flags.shape}")
+        idle = self._idle(n, flags)
+        self.last_idle = idle
+        self._frame += n
+        x = np.clip(self.targets(rotvec) + idle, self.lo, self.hi)
+        return self._limit(x)
+
+    def flush(self) -> np.ndarray:
+        """Nothing is held back (no look-ahead); reset for a new stream."""
+        self.reset()
+        return np.empty((0, 3))
+
+    def offline(self, rotvec: np.ndarray, speaking: np.ndarray | None = None) -> np.ndarray:
+        """The offline twin: map a whole array from the neutral pose, leaving state alone."""
+        twin = HeadMapper(self.mapping, self.profile, 1.0 / self.dt)
+        return twin.push(rotvec, speaking)
+
+
+__all__ = ["EULER_SEQUENCE", "HeadMapper", "brake_speed", "joints_to_rotvec", "rotvec_to_joints"]

@@ -1,0 +1,350 @@
+"""The whole motion pipeline: audio blocks in, joint targets out, one streaming object.
+
+    audio ─► StreamingMfcc ─► RegressorStage ─► motion filter ─► HeadMapper ─► targets
+
+Each push returns the frames that became final, with every per-frame quantity aligned on the
+same frame numbers (:class:`Frames`): the capture time of the audio sample at the frame's
+centre, the frame's log energy and speaking flag, the regressor's raw rotation vector, the
+filtered rotation vector and the joint targets. Raw motion and energy are held until the
+filter releases the same frame, so the runtime and the telemetry never re-align anything.
+
+Capture time: ``push(samples, t_capture)`` gives the capture time of the block's first
+sample; frame t is centred on sample ``t * hop``, so its time is the capture time of that
+sample. Blocks without a time continue the clock of the previous block (or start at 0 s),
+which is what offline runs use.
+
+Look-ahead: :meth:`Pipeline.lookahead_breakdown` gives each stage's algorithmic look-ahead in
+ms (MFCC window past the frame centre, regressor future context, filter window) and
+:attr:`Pipeline.lookahead_ms` their sum; the mapper adds none.
+
+:func:`predict_wav` runs the same streaming objects over a WAV file as fast as possible.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from controller.config import MODES, load_profile, resolve_path
+from controller.errors import InputError
+from controller.features import StreamingMfcc
+from controller.filters import make_filter
+from controller.inference import RegressorStage, load_regressor
+from controller.mapping import HeadMapper
+from controller.rates import FRAME_RATE_HZ, SAMPLE_RATE_HZ
+
+if TYPE_CHECKING:
+    from controller.config import PipelineConfig, RobotProfile
+    from controller.stream import Stage
+
+log = logging.getLogger(__name__)
+
+STAGES = ("mfcc", "regressor", "filter", "mapper")
+# predict_wav pushes one second at a time: the same streaming code as a live run, with
+# blocks large enough that per-call overheads vanish and memory stays bounded.
+PREDICT_BLOCK_SAMPLES = SAMPLE_RATE_HZ
+
+
+@dataclass
+class Frames:
+    """Frames released by one push or flush; all arrays have the same length ``n``.
+
+    Attributes:
+        index: (n,) frame numbers (frame i is centred on audio sample i * hop).
+        t_capture: (n,) capture time (s) of the audio sample at each frame's centre.
+        energy: (n,) log energy (dB) of each frame's audio.
+        speaking: (n,) the voice-activity flag the mapper used.
+        raw: (n, 3) regressor output, rotation vectors (rad).
+        filtered: (n, 3) after the motion filter (rad).
+        targets: (n, 3) joint targets pan, tilt, roll (rad).
+    """
+
+    index: np.ndarray
+    t_capture: np.ndarray
+    energy: np.ndarray
+    speaking: np.ndarray
+    raw: np.ndarray
+    filtered: np.ndarray
+    targets: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    @staticmethod
+    def empty() -> Frames:
+        z3 = np.zeros((0, 3))
+        return Frames(np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.float32),
+                      np.zeros(0, bool), z3, z3, z3)
+
+    @staticmethod
+    def concat(parts: list[Frames]) -> Frames:
+        """Join consecutive outputs into one."""
+        parts = [p for p in parts if len(p)]
+        if not parts:
+            return Frames.empty()
+        return Frames(*(np.concatenate([getattr(p, f.name) for p in parts])
+                        for f in dataclasses.fields(Frames)))
+
+
+@dataclass
+class _Clock:
+    """Capture time of audio samples, from (first sample, time) records of the blocks."""
+
+    hop: int
+    rate: int
+    starts: list[int] = field(default_factory=list)
+    times: list[float] = field(default_factory=list)
+    n_samples: int = 0
+
+    def add(self, n: int, t_capture: float | None) -> None:
+        if n == 0:
+            return  # an empty block holds no sample to time
+        if t_capture is None:
+            t_capture = (self.times[-1] + (self.n_samples - self.starts[-1]) / self.rate
+                         if self.starts else self.n_samples / self.rate)
+        self.starts.append(self.n_samples)
+        self.times.append(float(t_capture))
+        self.n_samples += n
+
+    def frame_times(self, first: int, count: int) -> np.ndarray:
+        """Capture times of frames ``first .. first + count - 1`` (their centre samples)."""
+        if count <= 0:
+            return np.zeros(0)
+        samples = (first + np.arange(count)) * self.hop
+        starts = np.asarray(self.starts)
+        # The block holding each sample; a centre past the last sample (the end padding)
+        # extends the last block's clock.
+        which = np.clip(np.searchsorted(starts, samples, side="right") - 1, 0, len(starts) - 1)
+        out = np.asarray(self.times)[which] + (samples - starts[which]) / self.rate
+        # Forget blocks before the oldest sample still to be timed.
+        keep = int(which[-1])
+        del self.starts[:keep], self.times[:keep]
+        return out
+
+
+class Pipeline:
+    """MFCC -> regressor -> motion filter -> head mapper, as one streaming object.
+
+    Use :func:`build_pipeline` to make one from a config.
+
+    Args:
+        mfcc: the streaming MFCC stage.
+        regressor: the streaming regressor.
+        motion_filter: any motion filter stage (``controller.filters``).
+        mapper: the head mapper.
+        speech_threshold_db: frame log energy above which a frame counts as speech.
+        mode: "paper" or "low-latency" (reported only).
+        filter_name: the filter's name (reported only).
+        timing: accumulate each stage's CPU time in :attr:`stage_cpu_s` (benchmarks).
+    """
+
+    def __init__(self, mfcc: StreamingMfcc, regressor: RegressorStage, motion_filter: Stage,
+                 mapper: HeadMapper, *, speech_threshold_db: float = -45.0,
+                 mode: str = "paper", filter_name: str = "", timing: bool = False) -> None:
+        self.mfcc = mfcc
+        self.regressor = regressor
+        self.filter = motion_filter
+        self.mapper = mapper
+        self.speech_threshold_db = speech_threshold_db
+        self.mode = mode
+        self.filter_name = filter_name
+        self.timing = timing
+        self.stage_cpu_s = dict.fromkeys(STAGES, 0.0)
+        self.latency_frames = (mfcc.latency_frames + regressor.latency_frames
+                               + motion_filter.latency_frames + mapper.latency_frames)
+        self.nonfinite_samples = 0
+        self._reset()
+
+    def _reset(self) -> None:
+        self._clock = _Clock(self.mfcc.hop_samples, SAMPLE_RATE_HZ)
+        self._next_frame = 0  # next frame the mapper will release
+        # Per-frame values waiting for the filter to release their frame, from _next_frame on.
+        self._energy = np.zeros(0, np.float32)
+        self._raw = np.zeros((0, 3))
+
+    # --- look-ahead ------------------------------------------------------------------------
+
+    def lookahead_breakdown(self) -> dict[str, float]:
+        """Algorithmic look-ahead of each stage in milliseconds."""
+        frame_ms = 1000.0 / FRAME_RATE_HZ
+        return {"mfcc": float(self.mfcc.lookahead_ms),
+                "regressor": self.regressor.latency_frames * frame_ms,
+                "filter": self.filter.latency_frames * frame_ms,
+                "mapper": self.mapper.latency_frames * frame_ms}
+
+    @property
+    def lookahead_ms(self) -> float:
+        """Total look-ahead: how far past a frame's centre the audio must reach."""
+        return float(sum(self.lookahead_breakdown().values()))
+
+    # --- streaming -------------------------------------------------------------------------
+
+    def _tick(self, stage: str, t0: float) -> float:
+        t1 = time.thread_time()
+        self.stage_cpu_s[stage] += t1 - t0
+        return t1
+
+    def _samples(self, samples: np.ndarray) -> np.ndarray:
+        x = np.asarray(samples, dtype=np.float32).reshape(-1)
+        finite = np.isfinite(x)
+        if not finite.all():
+            # A broken device or file must not poison the features (and the head): silence.
+            if self.nonfinite_samples == 0:
+                log.warning("audio contains NaN or inf samples; treating them as silence")
+            self.nonfinite_samples += int((~finite).sum())
+            x = np.where(finite, x, np.float32(0.0))
+        return x
+
+    def _motion(self, mfcc_rows: np.ndarray, energy: np.ndarray, final: bool,
+                t0: float) -> Frames:
+        """Run MFCC rows through regressor, filter and mapper; assemble the frames."""
+        self._energy = np.concatenate([self._energy, energy])
+        raw = self.regressor.push(mfcc_rows)
+        if final:
+            tail = self.regressor.flush()
+            raw = np.concatenate([raw, tail]) if len(tail) else raw
+        if self.timing:
+            t0 = self._tick("regressor", t0)
+        self._raw = np.concatenate([self._raw, raw])
+        filtered = self.filter.push(raw)
+        if final:
+            tail = self.filter.flush()
+            filtered = np.concatenate([filtered, tail]) if len(tail) else filtered
+        if self.timing:
+            t0 = self._tick("filter", t0)
+        n = len(filtered)
+        energy_n, self._energy = self._energy[:n], self._energy[n:]
+        raw_n, self._raw = self._raw[:n], self._raw[n:]
+        speaking = energy_n > self.speech_threshold_db
+        targets = self.mapper.push(filtered, speaking)
+        if final:
+            self.mapper.flush()
+        if self.timing:
+            self._tick("mapper", t0)
+        first = self._next_frame
+        self._next_frame += n
+        return Frames(np.arange(first, first + n), self._clock.frame_times(first, n),
+                      energy_n, speaking, raw_n, np.asarray(filtered, dtype=float), targets)
+
+    def push(self, samples: np.ndarray, t_capture: float | None = None) -> Frames:
+        """Consume one block of 16 kHz mono samples; return the frames now final.
+
+        Args:
+            samples: 1-D float samples (NaN/inf are counted and treated as silence).
+            t_capture: capture time (s) of the block's first sample; ``None`` continues the
+                previous block's clock.
+        """
+        t0 = time.thread_time() if self.timing else 0.0
+        x = self._samples(samples)
+        self._clock.add(len(x), t_capture)
+        rows = self.mfcc.push(x)
+        energy = self.mfcc.last_log_energy
+        if self.timing:
+            t0 = self._tick("mfcc", t0)
+        return self._motion(rows, energy, False, t0)
+
+    def flush(self) -> Frames:
+        """End of the stream: zero pad the audio, release the remaining frames, reset."""
+        t0 = time.thread_time() if self.timing else 0.0
+        rows = self.mfcc.flush()
+        energy = self.mfcc.last_log_energy
+        if self.timing:
+            t0 = self._tick("mfcc", t0)
+        out = self._motion(rows, energy, True, t0)
+        self._reset()
+        return out
+
+    def run(self, audio: np.ndarray, block_samples: int = PREDICT_BLOCK_SAMPLES) -> Frames:
+        """Stream a whole signal through (push in blocks, then flush) and join the output."""
+        audio = np.asarray(audio).reshape(-1)
+        parts = [self.push(audio[i:i + block_samples])
+                 for i in range(0, len(audio), block_samples)]
+        parts.append(self.flush())
+        return Frames.concat(parts)
+
+
+def build_pipeline(config: PipelineConfig, mode: str | None = None, *,
+                   filter_method: str | None = None, profile: RobotProfile | None = None,
+                   timing: bool = False) -> Pipeline:
+    """Build the streaming pipeline of ``config``.
+
+    Args:
+        config: the pipeline configuration.
+        mode: "paper" or "low-latency"; default ``config.mode``. Selects the model pair.
+        filter_method: a filter name (``controller.filters.FILTERS``); default
+            ``config.filter.method``.
+        profile: the robot profile for the mapper; default the file ``config.runtime.profile``.
+        timing: record per-stage CPU time (see :attr:`Pipeline.stage_cpu_s`).
+
+    Raises:
+        InputError: unknown mode or filter, missing or mismatching model files, bad profile.
+    """
+    mode = mode or config.mode
+    if mode not in MODES:
+        raise InputError(f"unknown mode {mode!r} (choose from {', '.join(MODES)})")
+    method = filter_method or config.filter.method
+    mfcc = StreamingMfcc(config.features)
+    regressor = RegressorStage(load_regressor(config, mode))
+    motion_filter = make_filter(config, method, mode)
+    if profile is None:
+        profile = load_profile(resolve_path(config.runtime.profile))
+    mapper = HeadMapper(config.mapping, profile, config.runtime.control_rate_hz)
+    pipeline = Pipeline(mfcc, regressor, motion_filter, mapper,
+                        speech_threshold_db=config.mapping.idle.speech_threshold_db,
+                        mode=mode, filter_name=method, timing=timing)
+    log.debug("pipeline %s/%s: look-ahead %s", mode, method, pipeline.lookahead_breakdown())
+    return pipeline
+
+
+# --- WAV files ------------------------------------------------------------------------------
+
+
+def read_wav(path: str | Path) -> np.ndarray:
+    """A WAV file as 16 kHz mono float32, conditioned as ``headsync run`` conditions it.
+
+    Reading, resampling and down-mixing are :func:`controller.audio.load_wav`; the input
+    conditioning (NaN/inf -> 0, clipping, DC blocker) is the offline twin of what a
+    :class:`~controller.audio.WavSource` applies block by block, so ``predict`` and ``run``
+    see the same samples.
+
+    Raises:
+        InputError: the file is missing, truncated, not a WAV or holds no samples.
+    """
+    from controller.audio import condition, load_wav
+
+    audio, _ = load_wav(path)
+    samples, _ = condition(audio, name=Path(path).name)
+    return samples
+
+
+def run_wav(path: str | Path, config: PipelineConfig, mode: str | None = None,
+            filter_method: str | None = None, profile: RobotProfile | None = None) -> Frames:
+    """Run the streaming pipeline over a WAV file as fast as possible; all frames out.
+
+    Raises:
+        InputError: bad WAV, model or config.
+    """
+    audio = read_wav(path)
+    pipeline = build_pipeline(config, mode, filter_method=filter_method, profile=profile)
+    return pipeline.run(audio)
+
+
+def predict_wav(path: str | Path, config: PipelineConfig, mode: str | None = None,
+                filter_method: str | None = None) -> np.ndarray:
+    """Filtered head motion (n, 3) rotation vectors at 100 Hz for a WAV file.
+
+    n = 1 + samples // 160, frame t at time t / 100 s (the motion CSV convention).
+
+    Raises:
+        InputError: bad WAV, model or config.
+    """
+    return run_wav(path, config, mode, filter_method).filtered
+
+
+__all__ = ["Frames", "Pipeline", "build_pipeline", "predict_wav", "read_wav", "run_wav"]

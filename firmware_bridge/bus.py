@@ -1,0 +1,477 @@
+"""A thin, thread-safe layer over the unmodified ``dynamixel_sdk`` (Protocol 2.0).
+
+What this layer adds to the SDK, and why:
+
+- ``typing.Protocol`` classes naming exactly the SDK methods headsync uses, so a change in the
+  SDK shows up here and nowhere else;
+- the SDK's ``(value, comm_result, error)`` triples turned into exceptions:
+  :class:`CommunicationError` (no, late or corrupt status packet: retried up to
+  ``max_retries`` times) and :class:`ServoError` (the servo answered with an error byte:
+  never retried, the same packet would fail again);
+- one lock around the port: the bus is half duplex, so a goal write must never start while a
+  servo is still answering a read issued by another thread;
+- sync reads that do not busy-wait: the SDK spins a core until the status packets arrive, so
+  :meth:`DynamixelBus.sync_read` sends the request, sleeps until the expected bytes are
+  buffered (or a short deadline passes) and only then lets the SDK parse them;
+- EEPROM writes refused while torque is on (the servo would answer with an Access Error), and
+  a :meth:`DynamixelBus.torque_disabled` context manager for doing them properly;
+- the USB adapter's latency timer checked on open (DESIGN.md: FTDI/U2D2 default 16 ms).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import threading
+import time
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+from controller.errors import RuntimeFailure
+from firmware_bridge.tables import Reg, Register, register
+
+log = logging.getLogger(__name__)
+
+# Status error byte (Protocol 2.0 status packet): bit 7 is the hardware alert, bits 0-6 the
+# error number (DESIGN.md "Dynamixel facts"). The alert is not a failure of the instruction.
+ALERT_BIT = 0x80
+ERROR_NAMES = {1: "result fail", 2: "instruction error", 3: "CRC error", 4: "data range error",
+               5: "data length error", 6: "data limit error", 7: "access error"}
+BROADCAST_ID = 0xFE
+# A status packet is header(4) + id + length(2) + instruction + error + params + CRC(2).
+STATUS_OVERHEAD = 11
+SYNC_READ_OVERHEAD = 14      # instruction packet of a sync read, plus one byte per id
+SYSFS_USB_SERIAL = Path("/sys/bus/usb-serial/devices")
+# Slack on top of wire time and adapter latency before a status packet counts as missing:
+# covers the servo's processing and, on a virtual bus, the emulator thread being scheduled.
+REPLY_MARGIN_MS = 8.0
+
+
+class PortHandlerLike(Protocol):
+    """The parts of ``dynamixel_sdk.PortHandler`` used here."""
+
+    is_open: bool
+    is_using: bool
+    ser: Any
+
+    def openPort(self) -> bool: ...  # noqa: N802 - SDK names
+    def closePort(self) -> None: ...  # noqa: N802
+    def setBaudRate(self, baudrate: int) -> bool: ...  # noqa: N802
+    def getBaudRate(self) -> int: ...  # noqa: N802
+    def getBytesAvailable(self) -> int: ...  # noqa: N802
+    def setPacketTimeoutMillis(self, msec: float) -> None: ...  # noqa: N802
+
+
+class PacketHandlerLike(Protocol):
+    """The parts of ``dynamixel_sdk.Protocol2PacketHandler`` used here."""
+
+    def ping(self, port: PortHandlerLike, dxl_id: int) -> tuple[int, int, int]: ...
+    def broadcastPing(self, port: PortHandlerLike) -> tuple[dict, int]: ...  # noqa: N802
+    def readTxRx(self, port: PortHandlerLike, dxl_id: int, address: int,  # noqa: N802
+                 length: int) -> tuple[list[int], int, int]: ...
+    def writeTxRx(self, port: PortHandlerLike, dxl_id: int, address: int,  # noqa: N802
+                  length: int, data: list[int]) -> tuple[int, int]: ...
+    def writeTxOnly(self, port: PortHandlerLike, dxl_id: int, address: int,  # noqa: N802
+                    length: int, data: list[int]) -> int: ...
+    def reboot(self, port: PortHandlerLike, dxl_id: int) -> tuple[int, int]: ...
+    def syncReadTx(self, port: PortHandlerLike, start_address: int,  # noqa: N802
+                   data_length: int, param: list[int], param_length: int,
+                   fast_option: bool) -> int: ...
+    def readRx(self, port: PortHandlerLike, dxl_id: int,  # noqa: N802
+               length: int) -> tuple[list[int], int, int]: ...
+    def getTxRxResult(self, result: int) -> str: ...  # noqa: N802
+
+
+class GroupSyncWriteLike(Protocol):
+    """The parts of ``dynamixel_sdk.GroupSyncWrite`` used here."""
+
+    def addParam(self, dxl_id: int, data: list[int]) -> bool: ...  # noqa: N802
+    def changeParam(self, dxl_id: int, data: list[int]) -> bool: ...  # noqa: N802
+    def txPacket(self) -> int: ...  # noqa: N802
+
+
+class BusError(RuntimeFailure):
+    """Base of the bus errors (CLI exit 1)."""
+
+
+class CommunicationError(BusError):
+    """No valid status packet (timeout, corrupt, port busy or closed) after the retries."""
+
+    def __init__(self, message: str, dxl_id: int | None = None, comm_result: int = 0) -> None:
+        super().__init__(message)
+        self.dxl_id = dxl_id
+        self.comm_result = comm_result
+
+
+class ServoError(BusError):
+    """The servo answered, with an error number in its status packet."""
+
+    def __init__(self, message: str, dxl_id: int, error: int) -> None:
+        super().__init__(message)
+        self.dxl_id = dxl_id
+        self.error = error
+
+
+class EepromLockedError(BusError):
+    """An EEPROM write was asked for while torque is on; nothing was sent."""
+
+
+@dataclass
+class BusStats:
+    """Counters of the wire: what went out, what came back, what was missing."""
+
+    sync_writes: int = 0
+    sync_reads: int = 0
+    timeouts: int = 0
+    corrupt: int = 0
+    retries: int = 0
+    alerts: int = 0
+
+    @property
+    def missing(self) -> int:
+        return self.timeouts + self.corrupt
+
+
+def latency_timer_ms(port_path: str, sysfs: Path = SYSFS_USB_SERIAL) -> int | None:
+    """The USB-serial adapter's latency timer for ``port_path`` (symlinks followed).
+
+    Returns None when the port is not a USB-serial device (a pty, ttyACM, or not Linux).
+    """
+    name = os.path.basename(os.path.realpath(port_path))
+    try:
+        return int((sysfs / name / "latency_timer").read_text().strip())
+    except (OSError, ValueError):
+        return None
+
+
+def latency_advice(port_path: str, value: int) -> str:
+    """The warning text for a latency timer above 1 ms: the command and the udev rule."""
+    name = os.path.basename(os.path.realpath(port_path))
+    return (f"{port_path}: USB latency timer is {value} ms, so every read waits up to "
+            f"{2 * value} ms; set it to 1 ms now with\n"
+            f"  echo 1 | sudo tee /sys/bus/usb-serial/devices/{name}/latency_timer\n"
+            "and permanently with the udev rule (then replug the adapter):\n"
+            "  echo 'ACTION==\"add\", SUBSYSTEM==\"usb-serial\", DRIVER==\"ftdi_sio\", "
+            "ATTR{latency_timer}=\"1\"' | sudo tee /etc/udev/rules.d/99-headsync.rules\n"
+            "  sudo udevadm control --reload-rules")
+
+
+class DynamixelBus:
+    """One serial port with Dynamixel X servos on it.
+
+    Args:
+        port_path: Serial device (``/dev/ttyUSB0``, a udev symlink, or a pseudo-terminal).
+        baud: Bit rate; must be one the SDK can set.
+        max_retries: Extra attempts after a missing or corrupt status packet.
+        sdk: The ``dynamixel_sdk`` module (a parameter only so that it is imported lazily).
+    """
+
+    def __init__(self, port_path: str, baud: int, max_retries: int = 3, sdk: Any = None) -> None:
+        if sdk is None:
+            import dynamixel_sdk as sdk
+        self._sdk = sdk
+        self.port_path = port_path
+        self.baud = baud
+        self.max_retries = max_retries
+        self.stats = BusStats()
+        self.lock = threading.RLock()
+        self.latency_ms = 0
+        self._port: PortHandlerLike | None = None
+        self._ph: PacketHandlerLike = sdk.PacketHandler(2.0)
+        self._torque: dict[int, bool] = {}
+        self._reg_torque = register("XL430-W250", Reg.TORQUE_ENABLE)  # same on all X models
+
+    # --- port -----------------------------------------------------------------------------
+
+    def open(self) -> None:
+        """Open the port at ``baud`` and check the adapter's latency timer.
+
+        Raises:
+            CommunicationError: The port cannot be opened or the baud rate set.
+        """
+        if not os.path.exists(self.port_path):
+            raise CommunicationError(
+                f"serial port {self.port_path} does not exist; is the adapter plugged in? "
+                "(ls /dev/ttyUSB* /dev/serial/by-id/)")
+        port = self._sdk.PortHandler(self.port_path)
+        try:
+            ok = port.openPort() and port.setBaudRate(self.baud)
+        except OSError as exc:  # serial.SerialException is an OSError
+            raise CommunicationError(f"cannot open {self.port_path}: {exc}") from exc
+        if not ok:
+            raise CommunicationError(f"cannot set {self.port_path} to {self.baud} baud")
+        self._port = port
+        latency = latency_timer_ms(self.port_path)
+        if latency is not None:
+            self.latency_ms = latency
+            if latency > 1:
+                log.warning(latency_advice(self.port_path, latency))
+
+    def close(self) -> None:
+        """Close the port (idempotent)."""
+        with self.lock:
+            if self._port is not None and self._port.is_open:
+                with contextlib.suppress(OSError):
+                    self._port.closePort()
+            self._port = None
+
+    @property
+    def is_open(self) -> bool:
+        return self._port is not None and self._port.is_open
+
+    @property
+    def port(self) -> PortHandlerLike:
+        if self._port is None:
+            raise CommunicationError(f"{self.port_path} is not open")
+        return self._port
+
+    def reply_timeout_ms(self, n_bytes: int) -> float:
+        """How long to wait for ``n_bytes`` of instruction and status before giving up."""
+        wire_ms = n_bytes * 10.0 * 1000.0 / self.baud
+        return wire_ms + 2.0 * self.latency_ms + REPLY_MARGIN_MS
+
+    # --- acknowledged single-servo instructions ------------------------------------------
+
+    def _check(self, what: str, dxl_id: int, result: int, error: int) -> None:
+        if result != self._sdk.COMM_SUCCESS:
+            if result == self._sdk.COMM_RX_CORRUPT:
+                self.stats.corrupt += 1
+            else:
+                self.stats.timeouts += 1
+            raise CommunicationError(
+                f"servo {dxl_id}: {what}: {self._ph.getTxRxResult(result)}", dxl_id, result)
+        if error & ALERT_BIT:
+            self.stats.alerts += 1
+        number = error & ~ALERT_BIT
+        if number:
+            raise ServoError(f"servo {dxl_id}: {what}: "
+                             f"{ERROR_NAMES.get(number, f'error {number}')}", dxl_id, error)
+
+    def _retry(self, what: str, dxl_id: int, call) -> Any:
+        last: CommunicationError | None = None
+        for attempt in range(self.max_retries + 1):
+            if attempt:
+                self.stats.retries += 1
+            with self.lock:
+                try:
+                    return call()
+                except CommunicationError as exc:
+                    last = exc
+                except OSError as exc:  # the port went away under us
+                    raise CommunicationError(f"servo {dxl_id}: {what}: port error: {exc}",
+                                             dxl_id) from exc
+        assert last is not None
+        raise CommunicationError(f"{last} (after {self.max_retries} retries)", dxl_id,
+                                 last.comm_result)
+
+    def ping(self, dxl_id: int, retries: bool = True) -> int:
+        """The model number of servo ``dxl_id``.
+
+        Raises:
+            CommunicationError: No answer (after the retries, if ``retries``).
+        """
+        def call() -> int:
+            model, result, error = self._ph.ping(self.port, dxl_id)
+            self._check("ping", dxl_id, result, error)
+            return model
+
+        if not retries:
+            with self.lock:
+                return call()
+        return self._retry("ping", dxl_id, call)
+
+    def broadcast_ping(self) -> dict[int, tuple[int, int]]:
+        """Every servo on the bus: ``{id: (model_number, firmware_version)}``."""
+        with self.lock:
+            found, result = self._ph.broadcastPing(self.port)
+        if result != self._sdk.COMM_SUCCESS and not found:
+            return {}
+        return {int(i): (int(v[0]), int(v[1])) for i, v in found.items()}
+
+    def read(self, dxl_id: int, reg: Register) -> int:
+        """Read one register (acknowledged, retried)."""
+        def call() -> int:
+            data, result, error = self._ph.readTxRx(self.port, dxl_id, reg.address, reg.size)
+            self._check(f"read {reg.name}", dxl_id, result, error)
+            return reg.decode(data)
+
+        return self._retry(f"read {reg.name}", dxl_id, call)
+
+    def write(self, dxl_id: int, reg: Register, value: int) -> None:
+        """Write one register and wait for the acknowledgement (retried).
+
+        Raises:
+            EepromLockedError: ``reg`` is in EEPROM and torque is on; nothing is sent.
+            ServoError: The servo refused the value (range, access).
+            CommunicationError: No acknowledgement after the retries.
+        """
+        if reg.eeprom and self.torque_on(dxl_id):
+            raise EepromLockedError(
+                f"servo {dxl_id}: refusing to write EEPROM register {reg.name} with torque "
+                "on (use torque_disabled())")
+        data = list(reg.encode(value))
+
+        def call() -> None:
+            result, error = self._ph.writeTxRx(self.port, dxl_id, reg.address, reg.size, data)
+            self._check(f"write {reg.name} = {value}", dxl_id, result, error)
+
+        self._retry(f"write {reg.name}", dxl_id, call)
+        if reg.address == self._reg_torque.address:
+            self._torque[dxl_id] = bool(value)
+
+    def broadcast_write(self, reg: Register, value: int) -> None:
+        """Write one RAM register on every servo at once (no acknowledgement)."""
+        if reg.eeprom:
+            raise EepromLockedError(f"refusing a broadcast write of EEPROM register {reg.name}")
+        with self.lock:
+            self._ph.writeTxOnly(self.port, BROADCAST_ID, reg.address, reg.size,
+                                 list(reg.encode(value)))
+        if reg.address == self._reg_torque.address:
+            for dxl_id in self._torque:
+                self._torque[dxl_id] = bool(value)
+
+    def reboot(self, dxl_id: int) -> None:
+        """Send the Reboot instruction (clears a hardware error; torque comes back off)."""
+        def call() -> None:
+            result, error = self._ph.reboot(self.port, dxl_id)
+            self._check("reboot", dxl_id, result, error)
+
+        self._retry("reboot", dxl_id, call)
+        self._torque[dxl_id] = False
+
+    # --- torque bookkeeping ---------------------------------------------------------------
+
+    def torque_on(self, dxl_id: int) -> bool:
+        """Whether torque is on (read from the servo the first time, then tracked)."""
+        if dxl_id not in self._torque:
+            self._torque[dxl_id] = bool(self.read(dxl_id, self._reg_torque))
+        return self._torque[dxl_id]
+
+    def forget_torque(self, dxl_id: int) -> None:
+        """Drop the tracked torque state (the servo was rebooted or may have changed it)."""
+        self._torque.pop(dxl_id, None)
+
+    @contextlib.contextmanager
+    def torque_disabled(self, ids: Iterable[int], restore: bool = True) -> Iterator[None]:
+        """Torque off on ``ids`` for the block (EEPROM writes), then back as it was.
+
+        Args:
+            ids: The servos.
+            restore: Turn torque back on afterwards for those that had it on.
+        """
+        ids = list(ids)
+        was_on = {i: self.torque_on(i) for i in ids}
+        for i in ids:
+            if was_on[i]:
+                self.write(i, self._reg_torque, 0)
+        try:
+            yield
+        finally:
+            if restore:
+                for i in ids:
+                    if was_on[i]:
+                        self.write(i, self._reg_torque, 1)
+
+    # --- group instructions ---------------------------------------------------------------
+
+    def make_sync_write(self, reg: Register, ids: Sequence[int]) -> SyncWriter:
+        """A reusable GroupSyncWrite of ``reg`` to ``ids`` (no status packets)."""
+        return SyncWriter(self, reg, ids)
+
+    def sync_read(self, start: int, length: int, ids: Sequence[int]
+                  ) -> tuple[dict[int, bytes], dict[int, int]]:
+        """One Sync Read of ``length`` bytes from ``start`` on ``ids``, retried for the missing.
+
+        The SDK would spin on the CPU until the status packets come; here the request is sent,
+        the thread sleeps until the expected bytes are buffered or the deadline passes, and
+        only then the SDK parses what arrived (with its own timeout already expired).
+
+        Returns:
+            ``(data, errors)``: the bytes of each servo that answered, and the status error
+            byte of each (the hardware alert is bit 7). Servos missing after the retries are
+            absent from both.
+        """
+        data: dict[int, bytes] = {}
+        errors: dict[int, int] = {}
+        wanted = list(ids)
+        for attempt in range(self.max_retries + 1):
+            if attempt:
+                self.stats.retries += 1
+            got, errs = self._sync_read_once(start, length, wanted)
+            data.update(got)
+            errors.update(errs)
+            wanted = [i for i in wanted if i not in got]
+            if not wanted:
+                break
+        return data, errors
+
+    def _sync_read_once(self, start: int, length: int, ids: list[int]
+                        ) -> tuple[dict[int, bytes], dict[int, int]]:
+        sdk = self._sdk
+        expect = (STATUS_OVERHEAD + length) * len(ids)
+        timeout_ms = self.reply_timeout_ms(expect + SYNC_READ_OVERHEAD + len(ids))
+        got: dict[int, bytes] = {}
+        errs: dict[int, int] = {}
+        with self.lock:
+            port = self.port
+            self.stats.sync_reads += 1
+            try:
+                result = self._ph.syncReadTx(port, start, length, list(ids), len(ids), False)
+                if result != sdk.COMM_SUCCESS:
+                    port.is_using = False
+                    self.stats.timeouts += len(ids)
+                    return got, errs
+                port.setPacketTimeoutMillis(timeout_ms)
+                deadline = time.monotonic() + timeout_ms / 1000.0
+                # Sleep in short steps: the expected bytes take ~1 ms at 1 Mbps.
+                while port.getBytesAvailable() < expect and time.monotonic() < deadline:
+                    time.sleep(0.0002)
+                for dxl_id in ids:
+                    raw, result, error = self._ph.readRx(port, dxl_id, length)
+                    if result == sdk.COMM_SUCCESS:
+                        got[dxl_id] = bytes(raw)
+                        errs[dxl_id] = error
+                        if error & ALERT_BIT:
+                            self.stats.alerts += 1
+                    elif result == sdk.COMM_RX_CORRUPT:
+                        self.stats.corrupt += 1
+                    else:
+                        self.stats.timeouts += 1
+            except OSError as exc:
+                raise CommunicationError(f"{self.port_path}: port error during sync read: "
+                                         f"{exc}") from exc
+        return got, errs
+
+
+class SyncWriter:
+    """A GroupSyncWrite kept across ticks: only the parameters change."""
+
+    def __init__(self, bus: DynamixelBus, reg: Register, ids: Sequence[int]) -> None:
+        self._bus = bus
+        self._reg = reg
+        self._ids = list(ids)
+        self._group: GroupSyncWriteLike = bus._sdk.GroupSyncWrite(
+            bus.port, bus._ph, reg.address, reg.size)
+        for i in self._ids:
+            self._group.addParam(i, list(reg.encode(0)))
+
+    def send(self, values: Sequence[int]) -> None:
+        """Send one value per id in one packet.
+
+        Raises:
+            CommunicationError: The packet could not be written to the port.
+        """
+        for dxl_id, value in zip(self._ids, values, strict=True):
+            self._group.changeParam(dxl_id, list(self._reg.encode(value)))
+        with self._bus.lock:
+            try:
+                result = self._group.txPacket()
+            except OSError as exc:
+                raise CommunicationError(f"{self._bus.port_path}: port error: {exc}") from exc
+        if result != self._bus._sdk.COMM_SUCCESS:
+            raise CommunicationError(f"sync write {self._reg.name}: "
+                                     f"{self._bus._ph.getTxRxResult(result)}")
+        self._bus.stats.sync_writes += 1

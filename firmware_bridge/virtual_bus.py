@@ -1,0 +1,590 @@
+"""A Protocol 2.0 bus on a pseudo-terminal: the emulated servos, served from a thread.
+
+The unmodified ``dynamixel_sdk`` opens :attr:`VirtualBus.port_path` exactly as it would open a
+U2D2 (``PortHandler(path).openPort()`` and ``setBaudRate``; a pty accepts every baud rate the
+SDK knows, 4.5 Mbps included, and the bus reads the host's setting back from the terminal, so a
+servo only hears the host when their baud rates agree, as on a real bus).
+
+Timing is that of a real half-duplex bus: an instruction takes ``bytes * 10 / baud`` seconds to
+arrive, the servo waits its Return Delay Time, and its status packet takes its own wire time;
+packets queue behind each other on the one line. Without faults, a round trip is therefore
+close to the physical limit at the configured baud rate.
+
+Example:
+    >>> with VirtualBus(profile) as bus:                      # doctest: +SKIP
+    ...     port = PortHandler(bus.port_path); port.openPort(); port.setBaudRate(1_000_000)
+    ...     ...
+    ...     assert bus.wait_for_writes(100, timeout=2.0)
+    ...     bus.goal_log(1)[-1]                                # (time, ticks)
+
+Fault injection (from tests, or ``headsync emulate --fault``): :meth:`drop_status`,
+:meth:`corrupt_crc`, :meth:`delay_replies`, :meth:`go_silent`, :meth:`close_port`,
+:meth:`hardware_error`, :meth:`stall`; :meth:`schedule` runs any of them later.
+
+The serving thread blocks in ``select`` with a short timeout (the firmware timers: watchdog,
+stall overload), so an idle bus costs almost no CPU. While a bus is open the interpreter's
+thread switch interval is lowered (``sys.setswitchinterval``), because the SDK busy-waits for
+replies in the test's own thread and would otherwise hold the GIL for 5 ms at a time.
+"""
+
+from __future__ import annotations
+
+import array
+import contextlib
+import fcntl
+import logging
+import os
+import random
+import select
+import sys
+import threading
+import time
+import tty
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from controller.errors import InputError, RuntimeFailure
+from firmware_bridge.emulator import Emulator, Outcome, VirtualServo
+from firmware_bridge.physics import ServoPhysics, load_physics
+from firmware_bridge.protocol import ErrorCode, Packet, StreamParser, wire_time_s
+from firmware_bridge.tables import HardwareError
+
+if TYPE_CHECKING:
+    from controller.config import RobotProfile
+
+log = logging.getLogger(__name__)
+
+_TCGETS2 = 0x802C542A  # Linux ioctl: struct termios2 with the numeric c_ispeed/c_ospeed
+
+# Nested buses share one lowered switch interval.
+_switch_lock = threading.Lock()
+_switch_users = 0
+_switch_saved = 0.005
+
+
+def default_profile() -> RobotProfile:
+    """The profile named by the default pipeline config (config/default.toml)."""
+    from controller.config import load_config, load_profile, resolve_path
+
+    return load_profile(resolve_path(load_config().runtime.profile))
+
+
+@dataclass
+class BusStats:
+    """Counters of one bus since it started."""
+
+    packets: int = 0                 # valid instruction packets received
+    replies: int = 0                 # status packets written
+    dropped: int = 0                 # status packets suppressed by faults
+    corrupted: int = 0               # status packets sent with a broken CRC
+    crc_errors: int = 0              # corrupt instruction packets received
+    garbage_bytes: int = 0
+    ignored: int = 0                 # packets not heard (deaf, baud mismatch, rebooting)
+    instructions: Counter = field(default_factory=Counter)
+
+
+@dataclass
+class Faults:
+    drop_rate: float = 0.0
+    corrupt_rate: float = 0.0
+    extra_delay_s: float = 0.0
+    silent_until: float = 0.0        # no status packets before this time (servos still hear)
+    deaf_until: float = 0.0          # nothing heard nor answered (a cut cable)
+
+
+class VirtualBus:
+    """Emulated servos behind a pseudo-terminal, served from a background thread.
+
+    Args:
+        profile: robot profile (object or TOML path); default: the default head profile.
+        physics: "simple", "mujoco", "module:Class", or a ServoPhysics instance.
+        link: optional symlink to create to the pty (replaced if it is a stale symlink).
+        seed: random seed for the probabilistic faults.
+        timed: pace replies like a real bus (False answers as fast as possible).
+        honour_host_baud: servos ignore the host when its baud rate differs from theirs.
+        tick_s: firmware timer period (watchdog, stall) while idle.
+        switch_interval_s: GIL switch interval while the bus runs; None leaves it alone.
+        reboot_s / overload_s: passed to the :class:`Emulator`.
+    """
+
+    def __init__(self, profile: RobotProfile | str | Path | None = None,
+                 physics: str | ServoPhysics = "simple", link: str | Path | None = None,
+                 seed: int = 0, timed: bool = True, honour_host_baud: bool = True,
+                 tick_s: float = 0.005, switch_interval_s: float | None = 5e-5,
+                 reboot_s: float = 0.05, overload_s: float = 0.5) -> None:
+        if profile is None:
+            profile = default_profile()
+        elif isinstance(profile, (str, Path)):
+            from controller.config import load_profile
+
+            profile = load_profile(profile)
+        self.profile: RobotProfile = profile
+        self.physics: ServoPhysics = (load_physics(physics, profile)
+                                      if isinstance(physics, str) else physics)
+        self.emulator = Emulator(profile, self.physics, reboot_s=reboot_s,
+                                 overload_s=overload_s)
+        self.link = Path(link) if link is not None else None
+        self.timed = timed
+        self.honour_host_baud = honour_host_baud
+        self.tick_s = tick_s
+        self.switch_interval_s = switch_interval_s
+        self.stats = BusStats()
+        self.faults = Faults()
+        self.errors: list[tuple[float, int, ErrorCode, str]] = []
+        self._rng = random.Random(seed)
+        self._parser = StreamParser()
+        self._lock = threading.RLock()
+        self._cond = threading.Condition(self._lock)
+        self._goals: dict[int, list[tuple[float, int]]] = {s.id: [] for s in
+                                                           self.emulator.servos}
+        self.goal_writes = 0
+        self._scheduled: list[tuple[float, str, Callable[[], None]]] = []
+        self._master = -1
+        self._slave = -1
+        self._wake_r = self._wake_w = -1
+        self._thread: threading.Thread | None = None
+        self._running = False
+        self._closed_port = False
+        self._bus_free = 0.0
+        self._last_rx = 0.0
+        self._t0 = 0.0
+        self.port_path = ""
+
+    # Life cycle ----------------------------------------------------------------------------
+
+    def __enter__(self) -> VirtualBus:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def start(self) -> str:
+        """Open the pty (and link) and start serving; returns the port path."""
+        if self._running:
+            return self.port_path
+        self._master, self._slave = os.openpty()
+        # Raw, no echo, before any host opens it: bytes must pass through untouched.
+        tty.setraw(self._slave)
+        os.set_blocking(self._master, False)
+        self.port_path = os.ttyname(self._slave)
+        if self.link is not None:
+            if self.link.is_symlink():
+                self.link.unlink()
+            elif self.link.exists():
+                self._close_fds()
+                raise InputError(f"--link {self.link}: exists and is not a symlink")
+            self.link.symlink_to(self.port_path)
+        self._wake_r, self._wake_w = os.pipe()
+        self._t0 = time.monotonic()
+        self._running = True
+        _lower_switch_interval(self.switch_interval_s)
+        self._thread = threading.Thread(target=self._serve, name="virtual-bus", daemon=True)
+        self._thread.start()
+        log.info("virtual bus on %s (%s)", self.link or self.port_path,
+                 ", ".join(f"id {s.id} {s.model}" for s in self.emulator.servos))
+        return self.port_path
+
+    def close(self) -> None:
+        """Stop serving, close the pty and remove the link."""
+        if not self._running:
+            return
+        self._running = False
+        with contextlib.suppress(OSError):
+            os.write(self._wake_w, b"x")
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        self._close_fds()
+        for fd in (self._wake_r, self._wake_w):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+        if self.link is not None and self.link.is_symlink():
+            self.link.unlink()
+        _restore_switch_interval(self.switch_interval_s)
+
+    def _close_fds(self) -> None:
+        for fd in (self._master, self._slave):
+            if fd >= 0:
+                with contextlib.suppress(OSError):
+                    os.close(fd)
+        self._master = self._slave = -1
+
+    @property
+    def path(self) -> str:
+        """The path to give the SDK: the link when there is one, else the pty."""
+        return str(self.link) if self.link is not None else self.port_path
+
+    # Observation ---------------------------------------------------------------------------
+
+    def servo(self, dxl_id: int) -> VirtualServo:
+        """The emulated servo (inspect under :meth:`locked` when the bus is running)."""
+        return self.emulator.servo(dxl_id)
+
+    def locked(self) -> threading.RLock:
+        """The lock the serving thread holds while it changes state (``with bus.locked():``)."""
+        return self._lock
+
+    def register(self, dxl_id: int, name: str) -> int:
+        """Current value of a register, present values brought up to date."""
+        with self._lock:
+            now = time.monotonic()
+            self.emulator.advance(now)
+            s = self.emulator.servo(dxl_id)
+            s.refresh(self.physics, now)
+            return s.get(name)
+
+    def goal_log(self, dxl_id: int) -> list[tuple[float, int]]:
+        """Accepted Goal Position writes to ``dxl_id``: (time.monotonic(), ticks), in order."""
+        with self._lock:
+            return list(self._goals.get(dxl_id, []))
+
+    def wait_for(self, predicate: Callable[[], bool], timeout: float) -> bool:
+        """Wait until ``predicate()`` (evaluated under the bus lock) is true; False on timeout."""
+        with self._cond:
+            return self._cond.wait_for(predicate, timeout)
+
+    def wait_for_writes(self, n: int, timeout: float) -> bool:
+        """Wait until ``n`` packets carrying goal positions have arrived since the start."""
+        return self.wait_for(lambda: self.goal_writes >= n, timeout)
+
+    def wait_for_packets(self, n: int, timeout: float) -> bool:
+        """Wait until ``n`` valid instruction packets have arrived since the start."""
+        return self.wait_for(lambda: self.stats.packets >= n, timeout)
+
+    def errors_of(self, code: ErrorCode) -> list[tuple[float, int, ErrorCode, str]]:
+        """Errors the servos answered (or would have, for sync/bulk writes) with ``code``."""
+        with self._lock:
+            return [e for e in self.errors if e[2] == code]
+
+    # Faults --------------------------------------------------------------------------------
+
+    def drop_status(self, rate: float) -> None:
+        """Drop this share (0..1) of status packets at random."""
+        with self._lock:
+            self.faults.drop_rate = _share(rate, "drop")
+
+    def corrupt_crc(self, rate: float) -> None:
+        """Send this share (0..1) of status packets with a wrong CRC."""
+        with self._lock:
+            self.faults.corrupt_rate = _share(rate, "corrupt")
+
+    def delay_replies(self, seconds: float) -> None:
+        """Add ``seconds`` before every status packet (on top of the return delay)."""
+        with self._lock:
+            self.faults.extra_delay_s = max(0.0, float(seconds))
+
+    def go_silent(self, seconds: float, deaf: bool = False) -> None:
+        """No status packets for ``seconds``; with ``deaf`` the servos hear nothing either
+        (as with a cut cable: the bus watchdog then runs out)."""
+        with self._lock:
+            until = time.monotonic() + seconds
+            if deaf:
+                self.faults.deaf_until = until
+            self.faults.silent_until = until
+
+    def close_port(self) -> None:
+        """Close the pty under the host's feet (an unplugged adapter)."""
+        with self._lock:
+            self._closed_port = True
+        with contextlib.suppress(OSError):
+            os.write(self._wake_w, b"x")
+
+    def hardware_error(self, dxl_id: int, bits: int = HardwareError.OVERLOAD) -> None:
+        """Latch Hardware Error Status bits on one servo (torque off for shutdown bits)."""
+        with self._lock:
+            self.emulator.advance(time.monotonic())
+            self.emulator.raise_hardware_error(dxl_id, bits)
+            self._cond.notify_all()
+
+    def stall(self, dxl_id: int, stalled: bool = True) -> None:
+        """Block (or free) a joint: it stays put, reads full load, then latches Overload."""
+        with self._lock:
+            self.emulator.advance(time.monotonic())
+            self.emulator.set_stall(dxl_id, stalled)
+
+    def clear_faults(self) -> None:
+        """Remove the communication faults (latched hardware errors need a reboot)."""
+        with self._lock:
+            self.faults = Faults()
+
+    def schedule(self, delay_s: float, action: Callable[[], None], name: str = "") -> None:
+        """Run ``action`` from the serving thread ``delay_s`` seconds from now."""
+        with self._lock:
+            self._scheduled.append((time.monotonic() + delay_s, name, action))
+            self._scheduled.sort(key=lambda x: x[0])
+        with contextlib.suppress(OSError):
+            os.write(self._wake_w, b"x")
+
+    # Serving -------------------------------------------------------------------------------
+
+    def _host_baud(self) -> int | None:
+        if not self.honour_host_baud:
+            return None
+        buf = array.array("i", [0] * 64)
+        try:
+            fcntl.ioctl(self._master, _TCGETS2, buf)
+        except OSError:
+            return None
+        return buf[10] or None  # c_ospeed: the host's configured baud rate
+
+    def _serve(self) -> None:
+        try:
+            self._serve_loop()
+        except Exception:  # the thread must not die silently: tests would only see timeouts
+            log.exception("virtual bus thread failed")
+            raise
+
+    def _serve_loop(self) -> None:
+        while self._running:
+            timeout = self.tick_s
+            if self._scheduled:
+                timeout = max(0.0, min(timeout, self._scheduled[0][0] - time.monotonic()))
+            try:
+                ready, _, _ = select.select([self._master, self._wake_r], [], [], timeout)
+            except (OSError, ValueError):
+                return
+            if not self._running:
+                return
+            if self._wake_r in ready:
+                with contextlib.suppress(OSError):
+                    os.read(self._wake_r, 512)
+            data = b""
+            if self._master in ready:
+                try:
+                    data = os.read(self._master, 4096)
+                except BlockingIOError:
+                    data = b""
+                except OSError:
+                    time.sleep(self.tick_s)  # no host side open (EIO): wait for one
+                    data = b""
+            now = time.monotonic()
+            self._run_scheduled(now)
+            if self._closed_port:
+                log.info("virtual bus: port closed by fault injection")
+                self._close_fds()
+                if self.link is not None and self.link.is_symlink():
+                    self.link.unlink()
+                with self._cond:
+                    self._cond.notify_all()
+                # Keep the firmware running (watchdogs!) with nobody able to talk to it.
+                while self._running:
+                    time.sleep(self.tick_s)
+                    with self._cond:
+                        self.emulator.advance(time.monotonic())
+                        self._cond.notify_all()
+                return
+            if data:
+                self._on_bytes(data, now)
+            elif self._parser.pending and now - self._last_rx > 0.1:
+                with self._lock:
+                    self._parser.clear()  # a real servo drops a half packet after a pause
+            with self._cond:
+                self.emulator.advance(time.monotonic())
+                self._cond.notify_all()
+
+    def _run_scheduled(self, now: float) -> None:
+        while True:
+            with self._lock:
+                if not self._scheduled or self._scheduled[0][0] > now:
+                    return
+                _, name, action = self._scheduled.pop(0)
+            log.info("virtual bus: scheduled fault %s", name or action)
+            action()
+
+    def _on_bytes(self, data: bytes, now: float) -> None:
+        self._last_rx = now
+        with self._lock:
+            packets = self._parser.feed(data)
+            corrupt = list(self._parser.corrupt)
+            self.stats.crc_errors = self._parser.stats.crc_errors
+            self.stats.garbage_bytes = self._parser.stats.garbage_bytes
+        host_baud = self._host_baud()
+        baud = host_baud or self.profile.baud_rate
+        for dxl_id, inst in corrupt:
+            with self._lock:
+                if now < self.faults.deaf_until:
+                    continue
+                outcome = self.emulator.handle_corrupt(dxl_id, inst, now, host_baud)
+            self._send(outcome, now)
+        for pk in packets:
+            # The packet has fully arrived once its bytes have crossed the (shared) line.
+            t_done = max(now, self._bus_free) + wire_time_s(pk.size, baud)
+            self._bus_free = t_done
+            if self.timed:
+                _sleep_until(t_done)
+            else:
+                t_done = time.monotonic()
+            with self._cond:
+                self.stats.packets += 1
+                self.stats.instructions[_inst_name(pk)] += 1
+                if t_done < self.faults.deaf_until:
+                    self.stats.ignored += 1
+                    self._cond.notify_all()
+                    continue
+                outcome = self.emulator.handle(pk, t_done, host_baud)
+                self._record(outcome, t_done)
+                self._cond.notify_all()
+            self._send(outcome, t_done)
+
+    def _record(self, outcome: Outcome, t: float) -> None:
+        if outcome.goals:
+            self.goal_writes += 1
+            for dxl_id, ticks in outcome.goals.items():
+                self._goals.setdefault(dxl_id, []).append((t, ticks))
+        for dxl_id, code, detail in outcome.errors:
+            self.errors.append((t, dxl_id, code, detail))
+
+    def _send(self, outcome: Outcome, t_done: float) -> None:
+        t = t_done
+        for reply in outcome.replies:
+            with self._lock:
+                faults = self.faults
+                silent = t < faults.silent_until
+                drop = silent or (faults.drop_rate > 0 and self._rng.random() < faults.drop_rate)
+                corrupt = not drop and faults.corrupt_rate > 0 and \
+                    self._rng.random() < faults.corrupt_rate
+                extra = faults.extra_delay_s
+            start = max(t, self._bus_free) + reply.delay_s + extra
+            end = start + wire_time_s(len(reply.data), reply.baud)
+            if drop:
+                with self._lock:
+                    self.stats.dropped += 1
+                # A dropped reply is a servo that never answered: the line stays free.
+                continue
+            self._bus_free = end
+            t = end
+            data = reply.data
+            if corrupt:
+                data = data[:-2] + bytes([data[-2] ^ 0xFF, data[-1]])
+            if self.timed:
+                _sleep_until(end)
+            try:
+                os.write(self._master, data)
+            except BlockingIOError:
+                log.warning("virtual bus: host is not reading; status packet lost")
+                continue
+            except OSError:
+                return
+            with self._lock:
+                self.stats.replies += 1
+                if corrupt:
+                    self.stats.corrupted += 1
+
+
+def _inst_name(pk: Packet) -> str:
+    from firmware_bridge.protocol import Instruction
+
+    try:
+        return Instruction(pk.instruction).name
+    except ValueError:
+        return f"0x{pk.instruction:02X}"
+
+
+def _share(rate: float, what: str) -> float:
+    rate = float(rate)
+    if not 0.0 <= rate <= 1.0:
+        raise InputError(f"{what} rate {rate} must be within 0..1")
+    return rate
+
+
+def _sleep_until(t: float) -> None:
+    d = t - time.monotonic()
+    if d > 0:
+        time.sleep(d)
+
+
+def _lower_switch_interval(value: float | None) -> None:
+    global _switch_users, _switch_saved
+    if value is None:
+        return
+    with _switch_lock:
+        if _switch_users == 0:
+            _switch_saved = sys.getswitchinterval()
+            sys.setswitchinterval(value)
+        _switch_users += 1
+
+
+def _restore_switch_interval(value: float | None) -> None:
+    global _switch_users
+    if value is None:
+        return
+    with _switch_lock:
+        _switch_users -= 1
+        if _switch_users == 0:
+            sys.setswitchinterval(_switch_saved)
+
+
+# --- fault specs for the command line ------------------------------------------------------
+
+FAULT_HELP = """\
+fault specs (repeatable), each optionally '@T' = T seconds after start:
+  drop=0.05           drop 5 % of status packets
+  corrupt=0.02        break the CRC of 2 % of status packets
+  delay=0.004         add 4 ms before every status packet
+  silent=0.3          no status packets for 0.3 s (servos still hear)
+  deaf=0.3            nothing heard or answered for 0.3 s (cut cable; watchdogs expire)
+  close               close the port (unplugged adapter)
+  hwerror=ID:BITS     latch hardware error bits (overload, overheating, input_voltage,
+                      electrical_shock, motor_encoder, or a number), e.g. hwerror=2:overload
+  stall=ID / unstall=ID   block or free a joint"""
+
+
+def apply_fault_spec(bus: VirtualBus, spec: str) -> None:
+    """Apply (or schedule, with ``@T``) one ``--fault`` spec to ``bus``.
+
+    Raises:
+        InputError: the spec is malformed; the message quotes it.
+    """
+    text, _, at = spec.partition("@")
+    name, _, value = text.partition("=")
+    name = name.strip().lower()
+    try:
+        delay = float(at) if at else 0.0
+        action = _fault_action(bus, name, value.strip())
+    except (ValueError, KeyError) as exc:
+        raise InputError(f"--fault {spec!r}: {exc} (see headsync emulate --help)") from exc
+    if delay > 0:
+        bus.schedule(delay, action, spec)
+    else:
+        action()
+
+
+def _fault_action(bus: VirtualBus, name: str, value: str) -> Callable[[], None]:
+    if name == "drop":
+        rate = _share(float(value), "drop")
+        return lambda: bus.drop_status(rate)
+    if name == "corrupt":
+        rate = _share(float(value), "corrupt")
+        return lambda: bus.corrupt_crc(rate)
+    if name == "delay":
+        seconds = float(value)
+        return lambda: bus.delay_replies(seconds)
+    if name in ("silent", "deaf"):
+        seconds = float(value)
+        return lambda: bus.go_silent(seconds, deaf=name == "deaf")
+    if name == "close":
+        return bus.close_port
+    if name == "hwerror":
+        sid, _, bits_text = value.partition(":")
+        dxl_id = int(sid)
+        bits = 0
+        for part in (bits_text or "overload").split("|"):
+            part = part.strip()
+            bits |= int(part, 0) if part[:1].isdigit() else HardwareError[part.upper()]
+        bus.servo(dxl_id)  # unknown id -> KeyError now, not later in the thread
+        return lambda: bus.hardware_error(dxl_id, bits)
+    if name in ("stall", "unstall"):
+        dxl_id = int(value)
+        bus.servo(dxl_id)
+        return lambda: bus.stall(dxl_id, name == "stall")
+    raise ValueError(f"unknown fault {name!r}")
+
+
+def require_linux_pty() -> None:
+    """Fail clearly where pseudo-terminals are missing (the bus needs os.openpty)."""
+    if not hasattr(os, "openpty"):
+        raise RuntimeFailure("the virtual bus needs pseudo-terminals (os.openpty), "
+                             "available on Linux and macOS")

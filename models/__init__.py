@@ -1,0 +1,1 @@
+"""Model training, shipped ONNX models and the synthesised talking-head corpus."""

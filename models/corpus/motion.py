@@ -1,0 +1,282 @@
+"""Head motion for a synthesised utterance: speech-locked gestures plus unlocked motion.
+
+Locked to the audio (what a regressor on MFCCs can learn):
+- nods (pitch) on pitch accents: 1-6 deg, 250-600 ms, minimum-jerk down-and-back shapes,
+  often with a small rebound, apex leading or lagging the accent by up to 100 ms; each nod
+  carries a little roll and yaw (cross-axis coupling);
+- small pitch bobs on unaccented syllable nuclei;
+- posture shifts (yaw turns, roll tilts) at phrase starts and yaw shakes at phrase ends;
+- activity that follows the voice: calmer in pauses, occasional small nods while listening.
+
+Not locked (what no regressor can predict, and a post-filter must not remove):
+- slow drift per axis (an Ornstein-Uhlenbeck process, smoothed to be differentiable),
+- breathing-rate sway, and a little band-limited micro-motion.
+
+Angles are built in degrees and returned in radians as (n, 3) rotation vectors (x pitch,
+y yaw, z roll) at 100 Hz. Everything comes from the Generator passed in.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.signal import butter, lfilter, sosfilt
+from scipy.spatial.transform import Rotation
+
+from controller.rates import FRAME_RATE_HZ
+from models.corpus.prosody import Prosody
+from models.corpus.speakers import SpeakerStyle
+
+FS = float(FRAME_RATE_HZ)
+NOD_DEG = (1.0, 6.0)      # nod amplitude range (DESIGN.md)
+NOD_S = (0.25, 0.6)       # nod duration range
+MAX_LEAD_S = 0.1          # gestures lead or lag their accent by at most this
+
+
+def min_jerk(u: np.ndarray) -> np.ndarray:
+    """Minimum-jerk position profile 0 -> 1 for u in [0, 1] (clipped outside)."""
+    u = np.clip(u, 0.0, 1.0)
+    return u ** 3 * (10.0 - 15.0 * u + 6.0 * u ** 2)
+
+
+def bump(n: int, centre: float, rise_s: float, fall_s: float) -> tuple[int, np.ndarray]:
+    """A 0 -> 1 -> 0 minimum-jerk excursion peaking at frame ``centre``.
+
+    Returns:
+        (first frame, values) of the bump, clipped to [0, n).
+    """
+    start = centre - rise_s * FS
+    stop = centre + fall_s * FS
+    i0 = max(0, int(np.floor(start)))
+    i1 = min(n, int(np.ceil(stop)) + 1)
+    if i1 <= i0:
+        return i0, np.zeros(0)
+    t = np.arange(i0, i1, dtype=float)
+    up = min_jerk((t - start) / max(centre - start, 1e-9))
+    down = 1.0 - min_jerk((t - centre) / max(stop - centre, 1e-9))
+    return i0, np.where(t <= centre, up, down)
+
+
+def _add(track: np.ndarray, i0: int, values: np.ndarray, scale: float) -> None:
+    track[i0:i0 + len(values)] += scale * values
+
+
+def smooth_ou(n: int, std: float, tau_s: float, rng: np.random.Generator,
+              smooth_hz: float = 0.8, warmup_s: float = 20.0) -> np.ndarray:
+    """Stationary Ornstein-Uhlenbeck drift, low-passed so that it is smooth (has a velocity).
+
+    A raw OU path is rough (white velocity); real drift is slow and smooth, so the path goes
+    through a 2nd-order low-pass. ``std`` is the stationary std after smoothing.
+    """
+    warm = int(warmup_s * FS)
+    a = np.exp(-1.0 / (tau_s * FS))
+    sos = butter(2, smooth_hz, fs=FS, output="sos")
+    # Exact stationary std of the filtered unit process, from its impulse response.
+    impulse = np.zeros(int(12 * tau_s * FS) + 500)
+    impulse[0] = np.sqrt(1.0 - a * a)
+    unit_std = np.sqrt(np.sum(sosfilt(sos, lfilter([1.0], [1.0, -a], impulse)) ** 2))
+    w = rng.standard_normal(n + warm) * np.sqrt(1.0 - a * a)
+    x = sosfilt(sos, lfilter([1.0], [1.0, -a], w))[warm:]
+    return (std / unit_std) * x
+
+
+def band_noise(n: int, lo_hz: float, hi_hz: float, rng: np.random.Generator) -> np.ndarray:
+    """Unit-std band-limited noise (causal Butterworth band-pass of white noise)."""
+    warm = 200
+    sos = butter(2, [lo_hz, hi_hz], btype="bandpass", fs=FS, output="sos")
+    x = sosfilt(sos, rng.standard_normal(n + warm))[warm:]
+    return x / (np.std(x) + 1e-12)
+
+
+def _activity(prosody: Prosody, pause_activity: float) -> np.ndarray:
+    """1 in speech, ``pause_activity`` in pauses, with 300 ms smooth transitions."""
+    act = np.where(prosody.active, 1.0, pause_activity)
+    k = np.hanning(31)
+    k /= k.sum()
+    return np.convolve(np.pad(act, 15, mode="edge"), k, mode="valid")
+
+
+def _lead(style: SpeakerStyle, rng: np.random.Generator, extra: float = 0.0) -> float:
+    """Gesture-to-accent offset in seconds (positive: gesture first), within +-100 ms."""
+    return float(np.clip(rng.normal(style.lead_s + extra, style.lead_jitter_s),
+                         -MAX_LEAD_S, MAX_LEAD_S))
+
+
+class _Posture:
+    """Piecewise posture: mean-reverting targets joined by minimum-jerk transitions."""
+
+    RHO = 0.5  # each shift keeps half of the previous offset: postures revert to neutral
+
+    def __init__(self, n: int, std: np.ndarray, rng: np.random.Generator) -> None:
+        self.track = np.zeros((n, 3))
+        self.level = np.zeros(3)
+        self.std = np.asarray(std, dtype=float)
+        self.rng = rng
+
+    def shift(self, axis: int, centre: float, dur_s: float, scale: float = 1.0,
+              extra: np.ndarray | None = None) -> float:
+        """Move ``axis`` to a new level around frame ``centre``; return the change.
+
+        ``extra`` (3,) adds coupled changes on the other axes per unit change of ``axis``.
+        """
+        target = self.RHO * self.level[axis] + self.rng.normal(
+            0.0, scale * self.std[axis] * np.sqrt(1.0 - self.RHO ** 2))
+        delta = np.zeros(3)
+        delta[axis] = target - self.level[axis]
+        if extra is not None:
+            delta += extra * delta[axis]
+        start = centre - 0.5 * dur_s * FS
+        i0 = max(0, int(np.floor(start)))
+        t = np.arange(i0, len(self.track), dtype=float)
+        self.track[i0:] += min_jerk((t - start) / (dur_s * FS))[:, None] * delta[None, :]
+        self.level += delta
+        return float(delta[axis])
+
+
+def generate_motion(prosody: Prosody, style: SpeakerStyle, rng: np.random.Generator
+                    ) -> np.ndarray:
+    """Head motion (n, 3) in radians for an utterance with the given prosody and speaker.
+
+    Args:
+        prosody: events measured from the utterance's audio.
+        style: the speaker (fixed across the speaker's files).
+        rng: random generator; the motion is a pure function of its state.
+
+    Returns:
+        Rotation vectors (rx pitch, ry yaw, rz roll) in radians at 100 Hz, n = prosody frames.
+    """
+    n = prosody.n_frames
+    deg = np.zeros((n, 3))
+    ex = style.expressivity
+    wp, wy, _wr = style.axis_weights
+    weights = np.asarray(style.axis_weights) / np.sum(style.axis_weights)
+    posture = _Posture(n, np.asarray(style.posture_deg) * ex, rng)
+    # Posture coupling: turning the head drags roll (and a little pitch) with it; raising the
+    # head tilts it slightly (signs chosen to match the reference's pooled correlations).
+    yaw_coupling = np.array([rng.uniform(0.0, 0.3), 0.0, style.yaw_roll])
+    pitch_coupling = np.array([0.0, 0.0, -rng.uniform(0.2, 0.5)])
+    coupling = {0: pitch_coupling, 1: yaw_coupling, 2: None}
+
+    def shift_dur() -> float:
+        return float(np.clip(style.shift_dur_s * np.exp(rng.normal(0.0, 0.45)), 0.35, 2.5))
+
+    # --- nods on pitch accents, sometimes with a posture shift --------------------------
+    for t, s in zip(prosody.accents, prosody.accent_strength, strict=True):
+        if rng.random() < style.accent_shift_prob:
+            axis = int(rng.choice(3, p=weights))
+            posture.shift(axis, t - _lead(style, rng) * FS, shift_dur(), extra=coupling[axis])
+        for axis, prob, size, dur_range in (
+                (0, 0.25, 0.8 * style.nod_deg * wp, (0.6, 1.3)),
+                (1, style.yaw_gesture_prob, style.yaw_gesture_deg, (0.35, 0.8)),
+                (2, style.roll_gesture_prob, style.roll_gesture_deg, (0.45, 1.0))):
+            if rng.random() < prob:  # raise, turn or tilt and back, apex near the accent
+                amp = size * ex * (0.6 + 0.8 * s) * np.exp(rng.normal(0.0, 0.3))
+                gdur = rng.uniform(*dur_range)
+                i0, b = bump(n, t - _lead(style, rng) * FS, 0.45 * gdur, 0.55 * gdur)
+                sign = rng.choice([-1.0, 1.0])
+                _add(deg[:, axis], i0, b, sign * amp)
+        if rng.random() > style.nod_prob:
+            continue
+        amp = style.nod_deg * ex * wp * (0.55 + 0.9 * s) * np.exp(rng.normal(0.0, 0.3))
+        amp = float(np.clip(amp, *NOD_DEG))
+        dur = float(np.clip(style.nod_dur_s * np.exp(rng.normal(0.0, 0.18)), *NOD_S))
+        apex = t - _lead(style, rng) * FS
+        sign = 1.0 if rng.random() < 0.85 else -1.0  # mostly downward nods, some upward
+        rise = dur * rng.uniform(0.35, 0.5)           # down quickly, back more slowly
+        i0, b = bump(n, apex, rise, dur - rise)
+        _add(deg[:, 0], i0, b, sign * amp)
+        # Cross-axis coupling: a nod drags a little roll and yaw, slightly delayed.
+        j0, bc = bump(n, apex + 2.0, rise, dur - rise)
+        _add(deg[:, 2], j0, bc, sign * amp * style.nod_roll * rng.uniform(0.6, 1.4))
+        _add(deg[:, 1], j0, bc, sign * amp * style.nod_yaw * rng.uniform(0.6, 1.4))
+        if rng.random() < style.rebound_prob:
+            rdur = 0.6 * dur
+            k0, rb = bump(n, apex + (dur - rise) * FS + 0.45 * rdur * FS, 0.45 * rdur,
+                          0.55 * rdur)
+            _add(deg[:, 0], k0, rb, -sign * amp * rng.uniform(0.15, 0.35))
+
+    # --- small bobs on the other syllable nuclei -------------------------------------------
+    accent_set = set(prosody.accents.tolist())
+    for t, s in zip(prosody.nuclei, prosody.nucleus_strength, strict=True):
+        if int(t) in accent_set or rng.random() > 0.5:
+            continue
+        amp = style.syllable_deg * ex * (0.4 + 0.8 * s) * np.exp(rng.normal(0.0, 0.3))
+        dur = rng.uniform(0.16, 0.26)
+        i0, b = bump(n, t - _lead(style, rng) * FS, 0.45 * dur, 0.55 * dur)
+        _add(deg[:, 0], i0, b, amp)
+        _add(deg[:, 1], i0, b, amp * 0.4 * rng.normal())
+        _add(deg[:, 2], i0, b, amp * 0.4 * rng.normal())
+
+    # --- posture shifts at phrase starts, shakes and relaxing at phrase ends ---------------
+    for a, b in prosody.phrases:
+        # Shifts start in the pause and settle as the phrase begins (speakers reorient
+        # before they speak).
+        onset = a - (_lead(style, rng, 0.05) + 0.15) * FS
+        for axis, prob in ((0, 0.5), (1, style.turn_prob), (2, style.tilt_prob)):
+            if rng.random() < prob:
+                posture.shift(axis, onset, shift_dur(), extra=coupling[axis])
+        if rng.random() < style.shake_prob:  # a yaw shake closing the phrase
+            f = rng.uniform(1.6, 2.8)
+            cycles = rng.choice([1.0, 1.5, 2.0])
+            length = cycles / f
+            amp = rng.uniform(1.5, 3.5) * wy * ex
+            c0 = b - 0.5 * length * FS
+            tt = np.arange(max(0, int(c0)), min(n, int(c0 + length * FS) + 1), dtype=float)
+            u = (tt - c0) / (length * FS)
+            window = np.sin(np.pi * np.clip(u, 0, 1)) ** 2
+            deg[tt.astype(int), 1] += amp * window * np.sin(2 * np.pi * f * (tt - c0) / FS)
+        if rng.random() < 0.5:  # phrase-final nod, running into the pause
+            amp = float(np.clip(style.nod_deg * ex * wp * np.exp(rng.normal(0.0, 0.3)),
+                                *NOD_DEG))
+            fdur = rng.uniform(0.5, 0.9)
+            i0, bb = bump(n, b + 0.1 * FS, 0.4 * fdur, 0.6 * fdur)
+            _add(deg[:, 0], i0, bb, amp)
+        if rng.random() < 0.3:  # settling back after the phrase
+            axis = int(rng.choice(3, p=weights))
+            posture.shift(axis, b + 0.3 * FS, shift_dur(), scale=0.5)
+
+    # --- listening: occasional slow nods and small shifts in long pauses -------------------
+    for a, b in _pauses(prosody, min_s=1.2):
+        t = a + rng.uniform(0.3, 1.0) * FS
+        while t < b - 0.5 * FS:
+            if rng.random() < 0.6:
+                amp = rng.uniform(1.0, 2.6) * ex * wp
+                dur = rng.uniform(0.35, 0.7)
+                i0, bb = bump(n, t, 0.45 * dur, 0.55 * dur)
+                _add(deg[:, 0], i0, bb, amp)
+            else:
+                posture.shift(int(rng.choice(3, p=weights)), t, shift_dur(),
+                              scale=style.pause_activity)
+            t += rng.uniform(0.5, 1.4) * FS
+    deg += posture.track
+
+    # --- unlocked: drift, breathing, micro-motion ------------------------------------------
+    act = _activity(prosody, style.pause_activity)
+    for k in range(3):
+        deg[:, k] += smooth_ou(n, style.drift_deg[k], style.drift_tau_s, rng)
+        deg[:, k] += style.micro_deg * ex * band_noise(n, 0.8, 4.0, rng) * act
+    phase = rng.uniform(0, 2 * np.pi) + np.cumsum(
+        2 * np.pi * style.breath_hz * (1.0 + 0.1 * band_noise(n, 0.02, 0.1, rng))) / FS
+    deg[:, 0] += style.breath_deg * np.sin(phase)
+    deg[:, 2] += 0.3 * style.breath_deg * np.sin(phase + 0.5)
+    return deg_to_rotvec(deg)
+
+
+def _pauses(prosody: Prosody, min_s: float) -> list[tuple[int, int]]:
+    """Silences between (and around) phrases longer than ``min_s``."""
+    edges = [0] + [x for ab in prosody.phrases for x in ab] + [prosody.n_frames]
+    out = []
+    for a, b in zip(edges[0::2], edges[1::2], strict=True):
+        if b - a >= min_s * FS:
+            out.append((a, b))
+    return out
+
+
+def deg_to_rotvec(deg: np.ndarray) -> np.ndarray:
+    """Small-angle composed head rotation (deg per axis) as a rotation vector in radians.
+
+    The three angles are built as rotation-vector components; at these amplitudes (< 15 deg)
+    treating them as the rotation vector itself is the natural choice (no Euler order).
+    """
+    rad = np.deg2rad(deg)
+    # Round trip through Rotation to normalise any component beyond pi (never at head angles).
+    return Rotation.from_rotvec(rad).as_rotvec()

@@ -1,0 +1,37 @@
+<!-- The scene around the headsync head: floor, lights, cameras. The robot is head.xml. -->
+<mujoco model="headsync_scene">
+  <include file="head.xml"/>
+
+  <!-- 2 ms step and implicitfast: DESIGN.md; 5 steps per 10 ms control tick -->
+  <option timestep="0.002" integrator="implicitfast"/>
+
+  <statistic center="0 0 0.33" extent="0.35"/>
+
+  <visual>
+    <!-- 1024 shadow map and no MSAA: default shadows are ~5x slower offscreen (DESIGN.md) -->
+    <quality shadowsize="1024" offsamples="0"/>
+    <global offwidth="640" offheight="480" azimuth="150" elevation="-12"/>
+    <headlight ambient="0.35 0.35 0.35" diffuse="0.35 0.35 0.35" specular="0.1 0.1 0.1"/>
+    <rgba haze="0.15 0.25 0.35 1"/>
+  </visual>
+
+  <asset>
+    <texture type="skybox" builtin="gradient" rgb1="0.42 0.55 0.68" rgb2="0.05 0.07 0.10"
+             width="256" height="256"/>
+    <texture type="2d" name="floor" builtin="checker" mark="edge" rgb1="0.30 0.32 0.35"
+             rgb2="0.22 0.24 0.27" markrgb="0.5 0.5 0.5" width="256" height="256"/>
+    <material name="floor" texture="floor" texuniform="true" texrepeat="8 8"/>
+  </asset>
+
+  <worldbody>
+    <geom name="floor" type="plane" size="0 0 0.05" material="floor" group="1"/>
+    <light name="key" pos="0.9 0.5 1.2" dir="-0.6 -0.35 -0.7" directional="true"
+           castshadow="true" diffuse="0.55 0.55 0.52"/>
+    <light name="fill" pos="0.4 -0.9 0.8" dir="-0.3 0.7 -0.5" directional="true"
+           castshadow="false" diffuse="0.25 0.26 0.30"/>
+    <!-- front: face-on at eye height; three_quarter: 45 degrees to the head's left, above -->
+    <camera name="front" pos="0.58 0 0.41" xyaxes="0 1 0 -0.1 0 1" fovy="40"/>
+    <camera name="three_quarter" pos="0.40 0.40 0.48" xyaxes="-0.707 0.707 0 -0.166 -0.166 0.972"
+            fovy="40"/>
+  </worldbody>
+</mujoco>
