@@ -1,1 +1,1 @@
-"""headsync controller: audio -> features -> regressor -> motion filter -> head mapping -> driver."""
+"""headsync controller: audio -> features -> regressor -> motion filter -> mapping -> driver."""
