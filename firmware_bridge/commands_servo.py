@@ -103,7 +103,7 @@ def run_scan(args: argparse.Namespace) -> int:
     print(f"{'ID':>3}  {'model':<11} {'number':>6} {'firmware':>8} {'baud':>8}")
     for dxl_id, model, number, firmware, baud in rows:
         print(f"{dxl_id:>3}  {model:<11} {number:>6} {firmware:>8} {baud:>8}")
-    print(f"{len(rows)} servo(s) on {args.port}")
+    print(f"found {len(rows)} servo(s) on {args.port}")
     return 0
 
 

@@ -28,6 +28,9 @@ Methods (all called from the emulator's single thread; no locking needed inside)
 - ``state(index) -> (pos_rad, vel_rad_s, load_fraction)``: present shaft angle, velocity and
   the load as a signed fraction of stall torque (-1..1, positive = resisting CCW motion).
 
+Optional: ``place(index, rad)`` puts a limp shaft at ``rad`` at rest (moved by hand), used by
+:meth:`firmware_bridge.virtual_bus.VirtualBus.set_position`.
+
 ``load_physics("simple" | "mujoco" | "package.module:Class", profile)`` builds one.
 "mujoco" is ``sim.servo_physics:MujocoServoPhysics`` (the sim issue).
 """
@@ -182,6 +185,14 @@ class SimpleServoPhysics:
                 return
         self._pos[i] += 0.5 * (v0 + v1) * h
         self._vel[i] = v1
+
+    def place(self, index: int, rad: float) -> None:
+        """Put the shaft at ``rad``, at rest (a person moved the limp joint)."""
+        self._pos[index] = float(rad)
+        self._vel[index] = 0.0
+        self._acc[index] = 0.0
+        if not self._torque[index]:
+            self._goal[index] = float(rad)
 
     def state(self, index: int) -> tuple[float, float, float]:
         load = 0.0

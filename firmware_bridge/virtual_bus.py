@@ -19,7 +19,8 @@ Example:
 
 Fault injection (from tests, or ``headsync emulate --fault``): :meth:`drop_status`,
 :meth:`corrupt_crc`, :meth:`delay_replies`, :meth:`go_silent`, :meth:`close_port`,
-:meth:`hardware_error`, :meth:`stall`; :meth:`schedule` runs any of them later.
+:meth:`raise_hardware_error`, :meth:`stall`; :meth:`schedule` runs any of them later.
+:meth:`set_position` moves a limp joint by hand (calibration tests).
 
 The serving thread blocks in ``select`` with a short timeout (the firmware timers: watchdog,
 stall overload), so an idle bus costs almost no CPU. While a bus is open the interpreter's
@@ -292,7 +293,7 @@ class VirtualBus:
         with contextlib.suppress(OSError):
             os.write(self._wake_w, b"x")
 
-    def hardware_error(self, dxl_id: int, bits: int = HardwareError.OVERLOAD) -> None:
+    def raise_hardware_error(self, dxl_id: int, bits: int = HardwareError.OVERLOAD) -> None:
         """Latch Hardware Error Status bits on one servo (torque off for shutdown bits)."""
         with self._lock:
             self.emulator.advance(time.monotonic())
@@ -304,6 +305,26 @@ class VirtualBus:
         with self._lock:
             self.emulator.advance(time.monotonic())
             self.emulator.set_stall(dxl_id, stalled)
+
+    def set_position(self, dxl_id: int, shaft_rad: float) -> None:
+        """Move servo ``dxl_id``'s shaft by hand to ``shaft_rad`` (radians from its centre tick,
+        native direction), as a person does during calibration.
+
+        Raises:
+            RuntimeFailure: torque is on (a powered servo resists being moved), or the physics
+                cannot be placed by hand.
+        """
+        with self._lock:
+            self.emulator.advance(time.monotonic())
+            s = self.emulator.servo(dxl_id)
+            if s.torque:
+                raise RuntimeFailure(f"servo {dxl_id} has torque on: it cannot be moved by hand")
+            place = getattr(self.physics, "place", None)
+            if place is None:
+                raise RuntimeFailure(f"physics {type(self.physics).__name__} has no place(); "
+                                     "it cannot be moved by hand")
+            place(s.index, float(shaft_rad))
+            s.refresh(self.physics, time.monotonic())
 
     def clear_faults(self) -> None:
         """Remove the communication faults (latched hardware errors need a reboot)."""
@@ -575,7 +596,7 @@ def _fault_action(bus: VirtualBus, name: str, value: str) -> Callable[[], None]:
             part = part.strip()
             bits |= int(part, 0) if part[:1].isdigit() else HardwareError[part.upper()]
         bus.servo(dxl_id)  # unknown id -> KeyError now, not later in the thread
-        return lambda: bus.hardware_error(dxl_id, bits)
+        return lambda: bus.raise_hardware_error(dxl_id, bits)
     if name in ("stall", "unstall"):
         dxl_id = int(value)
         bus.servo(dxl_id)

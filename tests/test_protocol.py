@@ -7,6 +7,7 @@ for CRC and byte stuffing, and hypothesis fuzzes the stream parser.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import re
@@ -120,10 +121,8 @@ class _FakePort:
         return True
 
 
-@FUZZ
-@given(dxl_id=st.integers(0, 0xFE), inst=st.sampled_from(list(p.Instruction)),
-       params=stuffy_bytes)
-def test_build_packet_equals_the_sdk(dxl_id: int, inst: int, params: bytes) -> None:
+def _sdk_tx(dxl_id: int, inst: int, params: bytes) -> tuple[int, bytes]:
+    """What ``Protocol2PacketHandler.txPacket`` writes for this instruction packet."""
     txpacket = [0] * (len(params) + 10)
     txpacket[4] = dxl_id
     length = len(params) + 3
@@ -131,8 +130,41 @@ def test_build_packet_equals_the_sdk(dxl_id: int, inst: int, params: bytes) -> N
     txpacket[7] = inst
     txpacket[8:8 + len(params)] = list(params)
     port = _FakePort()
-    assert _SDK.txPacket(port, txpacket) == dynamixel_sdk.COMM_SUCCESS
-    assert p.build_packet(dxl_id, inst, params) == port.written
+    return _SDK.txPacket(port, txpacket), port.written
+
+
+def _sdk_stuffed(dxl_id: int, inst: int, params: bytes) -> bytes:
+    """The packet the SDK's own ``addStuffing`` + ``updateCRC`` make (the e-manual's form)."""
+    length = len(params) + 3
+    packet = _SDK.addStuffing([0xFF, 0xFF, 0xFD, 0x00, dxl_id, length & 0xFF, length >> 8, inst,
+                               *params, 0, 0])
+    total = (packet[5] | packet[6] << 8) + 7
+    crc = _SDK.updateCRC(0, packet, total - 2)
+    return bytes(packet[:total - 2]) + bytes([crc & 0xFF, crc >> 8])
+
+
+@FUZZ
+@given(dxl_id=st.integers(0, 0xFE), inst=st.sampled_from(list(p.Instruction)),
+       params=stuffy_bytes)
+def test_build_packet_equals_the_sdk(dxl_id: int, inst: int, params: bytes) -> None:
+    built = p.build_packet(dxl_id, inst, params)
+    assert built == _sdk_stuffed(dxl_id, inst, params)
+    result, written = _sdk_tx(dxl_id, inst, params)
+    assert result == dynamixel_sdk.COMM_SUCCESS
+    if b"\xff\xff\xfd" not in bytes([inst]) + params:
+        assert built == written
+
+
+def test_sdk_txpacket_drops_its_own_stuffing() -> None:
+    # dynamixel-sdk 4.1.0 (Python): addStuffing builds the stuffed packet in a new list when
+    # the length grows, and txPacket ignores the return value, so it sends FF FF FD unstuffed.
+    # Our builder follows the e-manual (and addStuffing's result); the driver never sends
+    # such params (goal positions are < 4096), so the difference cannot reach a servo.
+    params = h("FF FF FD")
+    _, written = _sdk_tx(1, p.Instruction.WRITE, params)
+    assert h("FF FF FD FD") not in written
+    assert p.build_packet(1, p.Instruction.WRITE, params) == _sdk_stuffed(1, 3, params)
+    assert h("FF FF FD FD") in p.build_packet(1, p.Instruction.WRITE, params)
 
 
 @FUZZ
@@ -178,14 +210,16 @@ garbage = st.lists(
         st.sampled_from([h("FF"), h("FF FF"), h("FF FF FD"), h("FF FF FD 00"),
                          h("FF FF FD 00 01"), h("FF FF FD 00 01 07 00"), h("FF FF FD FD")]),
         # A truncated real packet: the classic left-over after a timeout.
-        st.builds(lambda pk, n: pk.to_bytes()[:n], packets, st.integers(1, 12)),
+        # (at most all but one byte: a whole packet is not garbage).
+        st.builds(lambda pk, n: pk.to_bytes()[:min(n, len(pk.to_bytes()) - 1)], packets,
+                  st.integers(1, 12)),
     ), max_size=4).map(b"".join)
 
 
 def _chunks(data: bytes, cuts: list[int]) -> list[bytes]:
     points = sorted({c % (len(data) + 1) for c in cuts})
     out, last = [], 0
-    for c in points + [len(data)]:
+    for c in [*points, len(data)]:
         out.append(data[last:c])
         last = c
     return out
@@ -257,7 +291,7 @@ def test_control_table_is_complete_and_consistent(model: str) -> None:
     assert table[t.Reg.MODEL_NUMBER].default == t.MODEL_NUMBERS[model]
     # No two registers overlap; EEPROM is below 64; every entry cites its manual page.
     spans = sorted((r.address, r.address + r.size, r.name) for r in table.values())
-    for (_, end, a), (start, _, b) in zip(spans, spans[1:], strict=False):
+    for (_, end, a), (start, _, b) in itertools.pairwise(spans):
         assert end <= start, f"{a} overlaps {b}"
     page = t.model_info(model).page
     for r in table.values():
@@ -311,7 +345,7 @@ def test_angle_conversion_round_trips_within_half_a_tick(rad: float) -> None:
 def test_unit_conversions() -> None:
     assert t.rad_to_ticks(0.0) == 2048
     assert t.rad_to_ticks(math.pi / 2) == 3072
-    assert t.RAD_PER_TICK == pytest.approx(0.00153398, abs=1e-8)
+    assert abs(t.RAD_PER_TICK - 0.00153398) <= 1e-8
     assert t.velocity_units_to_rad_s(1) == pytest.approx(0.229 * 2 * math.pi / 60)
     assert t.rad_s_to_velocity_units(2 * math.pi) == round(60 / 0.229)  # 1 rev/s = 262 units
     assert t.acceleration_units_to_rad_s2(1) == pytest.approx(214.577 * 2 * math.pi / 3600)
