@@ -167,9 +167,11 @@ class DynamixelBus:
         baud: Bit rate; must be one the SDK can set.
         max_retries: Extra attempts after a missing or corrupt status packet.
         sdk: The ``dynamixel_sdk`` module (a parameter only so that it is imported lazily).
+        sysfs: Where Linux lists USB-serial adapters (their ``latency_timer``).
     """
 
-    def __init__(self, port_path: str, baud: int, max_retries: int = 3, sdk: Any = None) -> None:
+    def __init__(self, port_path: str, baud: int, max_retries: int = 3, sdk: Any = None,
+                 sysfs: Path = SYSFS_USB_SERIAL) -> None:
         if sdk is None:
             import dynamixel_sdk as sdk
         self._sdk = sdk
@@ -179,6 +181,7 @@ class DynamixelBus:
         self.stats = BusStats()
         self.lock = threading.RLock()
         self.latency_ms = 0
+        self.sysfs = Path(sysfs)
         self._port: PortHandlerLike | None = None
         self._ph: PacketHandlerLike = sdk.PacketHandler(2.0)
         self._torque: dict[int, bool] = {}
@@ -204,7 +207,7 @@ class DynamixelBus:
         if not ok:
             raise CommunicationError(f"cannot set {self.port_path} to {self.baud} baud")
         self._port = port
-        latency = latency_timer_ms(self.port_path)
+        latency = latency_timer_ms(self.port_path, self.sysfs)
         if latency is not None:
             self.latency_ms = latency
             if latency > 1:
@@ -332,6 +335,24 @@ class DynamixelBus:
         if reg.address == self._reg_torque.address:
             for dxl_id in self._torque:
                 self._torque[dxl_id] = bool(value)
+
+    def write_unacknowledged(self, dxl_id: int, reg: Register, value: int) -> None:
+        """Write one RAM register to one servo without waiting for a status packet (for
+        Status Return Level itself: a servo at level 0 or 1 does not answer writes)."""
+        if reg.eeprom:
+            raise EepromLockedError(f"refusing an unacknowledged write of EEPROM register "
+                                    f"{reg.name}")
+        with self.lock:
+            try:
+                self._ph.writeTxOnly(self.port, dxl_id, reg.address, reg.size,
+                                     list(reg.encode(value)))
+                # A servo already at level 2 does answer: let that status packet arrive and
+                # drop it, or the next read would parse it as its own reply.
+                time.sleep(self.reply_timeout_ms(2 * STATUS_OVERHEAD + reg.size) / 1000.0)
+                self.port.ser.reset_input_buffer()
+            except OSError as exc:
+                raise CommunicationError(f"servo {dxl_id}: write {reg.name}: port error: "
+                                         f"{exc}", dxl_id) from exc
 
     def reboot(self, dxl_id: int) -> None:
         """Send the Reboot instruction (clears a hardware error; torque comes back off)."""

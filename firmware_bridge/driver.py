@@ -8,8 +8,9 @@ Implements :class:`controller.driver.HeadDriver` on the unmodified ``dynamixel_s
    delay 0, drive mode for the direction, homing offset 0, position limits), then RAM (gains,
    profile velocity/acceleration, status return level, bus watchdog cleared), set each goal to
    the present position, enable torque and arm the bus watchdog. Anything wrong stops *before*
-   torque is enabled, with a message naming the servo and the value. The ramp to neutral is
-   the runtime's (it writes targets; the safety envelope limits their speed).
+   torque is enabled, with a message naming the servo and the value. The ramp to neutral
+   after start is the runtime's (it writes targets; the safety envelope limits their speed);
+   tools call :meth:`DynamixelHead.ramp_to` themselves.
 2. :meth:`DynamixelHead.write_targets` every control tick: the safety envelope, then one
    GroupSyncWrite of the three goal positions (no status packets, no waiting).
 3. A background reader thread at ``profile.read_rate_hz``: one Sync Read of present current or
@@ -17,7 +18,8 @@ Implements :class:`controller.driver.HeadDriver` on the unmodified ``dynamixel_s
    packet carries the alert bit (and once a second regardless); hardware errors handled by the
    profile's policy; bus silence longer than ``silence_timeout_ms`` -> safe state. The reader
    shares the port through the bus lock and sleeps rather than spins while it waits.
-4. :meth:`DynamixelHead.stop`: bus watchdog cleared, then torque off or hold
+4. :meth:`DynamixelHead.stop`: a ramp to neutral (a no-op when the runtime already ramped
+   out; skipped in the safe state), bus watchdog cleared, then torque off or hold
    (``profile.shutdown``), port closed.
 
 Angles: a joint angle ``q`` (radians, profile frame) and the servo's reported angle ``r``
@@ -166,6 +168,8 @@ class DynamixelHead:
         self.port_path = port or profile.port
         rate = config.runtime.control_rate_hz if config is not None else 100
         self.tick_s = 1.0 / rate
+        self.ramp_s = config.runtime.ramp_s if config is not None else 1.0
+        self.neutral = np.array([profile.joint(n).neutral_rad for n in JOINT_ORDER])
         self.joints = joints_of(profile)
         self.ids = [j.dxl_id for j in self.joints]
         self.stats = DriverStats()
@@ -327,6 +331,15 @@ class DynamixelHead:
             self.bus.write(j.dxl_id, reg, value)
 
     def _configure(self) -> None:
+        # Every write below waits for its acknowledgement, and a servo left at Status Return
+        # Level 0 or 1 would never send one: set the level first, unacknowledged, and check it.
+        for j in self.joints:
+            reg = j.reg(Reg.STATUS_RETURN_LEVEL)
+            self.bus.write_unacknowledged(j.dxl_id, reg, STATUS_RETURN_ALL)
+            level = self.bus.read(j.dxl_id, reg)
+            if level != STATUS_RETURN_ALL:
+                raise RuntimeFailure(f"servo {j.label}: status_return_level reads {level} "
+                                     f"after writing {STATUS_RETURN_ALL}")
         with self.bus.torque_disabled(self.ids, restore=False):
             for j in self.joints:
                 lo, hi = j.ticks(j.min_rad), j.ticks(j.max_rad)
@@ -587,13 +600,46 @@ class DynamixelHead:
                 log.error("could not send torque off: %s", exc)
         self.fault_event.set()
 
+    def ramp_to(self, target_rad: np.ndarray, duration_s: float | None = None) -> None:
+        """Move to ``target_rad`` along a raised cosine, one goal per control tick.
+
+        The duration is ``duration_s`` (default: ``runtime.ramp_s``), stretched so that no joint
+        needs more than 80 % of its velocity limit; the envelope still checks every goal.
+
+        Raises:
+            HeadFault: The head went to its safe state during the ramp.
+        """
+        start = self.envelope.last_sent
+        target = np.clip(np.asarray(target_rad, dtype=float).reshape(3), self.envelope.min_rad,
+                         self.envelope.max_rad)
+        # A raised cosine peaks at pi/2 times the mean speed.
+        needed = float(np.max(np.abs(target - start) * (np.pi / 2)
+                              / (0.8 * self.envelope.max_velocity)))
+        duration = max(self.ramp_s if duration_s is None else duration_s, needed)
+        n = max(1, round(duration / self.tick_s))
+        t_next = time.monotonic()
+        for k in range(1, n + 1):
+            w = 0.5 - 0.5 * np.cos(np.pi * k / n)
+            self.write_targets(start + w * (target - start))
+            t_next += self.tick_s
+            delay = t_next - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+
     def stop(self) -> None:
-        """Clear the bus watchdog, then torque off or hold per profile; close the port.
+        """Ramp to neutral, clear the bus watchdog, then torque off or hold per profile;
+        close the port.
 
         Never raises: it runs on the way out of errors. Failures are logged.
         """
         if self._stopped:
             return
+        if self._started and self.fault is None and self.bus.is_open and \
+                np.max(np.abs(self.envelope.last_sent - self.neutral)) > tables.RAD_PER_TICK:
+            try:
+                self.ramp_to(self.neutral)
+            except Exception as exc:  # still switch torque off below
+                log.error("ramp to neutral on stop failed: %s", exc)
         self._stopped = True
         self._stop_reader.set()
         if self._reader is not None:
