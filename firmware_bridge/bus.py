@@ -260,6 +260,7 @@ class DynamixelBus:
                 self.stats.retries += 1
             with self.lock:
                 try:
+                    self._drop_stale_input()
                     return call()
                 except CommunicationError as exc:
                     last = exc
@@ -269,6 +270,14 @@ class DynamixelBus:
         assert last is not None
         raise CommunicationError(f"{last} (after {self.max_retries} retries)", dxl_id,
                                  last.comm_result)
+
+    def _drop_stale_input(self) -> None:
+        """Discard bytes already waiting: a status packet that came after its timeout would
+        otherwise be taken for the answer to the next instruction (same ID, wrong data). The
+        SDK's ``clearPort`` only drains output."""
+        port = self.port
+        if port.getBytesAvailable():
+            port.ser.reset_input_buffer()
 
     def ping(self, dxl_id: int, retries: bool = True) -> int:
         """The model number of servo ``dxl_id``.
@@ -283,6 +292,7 @@ class DynamixelBus:
 
         if not retries:
             with self.lock:
+                self._drop_stale_input()
                 return call()
         return self._retry("ping", dxl_id, call)
 
@@ -440,6 +450,7 @@ class DynamixelBus:
             port = self.port
             self.stats.sync_reads += 1
             try:
+                self._drop_stale_input()
                 result = self._ph.syncReadTx(port, start, length, list(ids), len(ids), False)
                 if result != sdk.COMM_SUCCESS:
                     port.is_using = False

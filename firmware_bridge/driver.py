@@ -73,6 +73,7 @@ class HardwareEvent:
     joint: str
     dxl_id: int
     status: int
+    poll: int = 0        # which state read (DynamixelHead.polls) saw it
 
     @property
     def bits(self) -> str:
@@ -176,6 +177,7 @@ class DynamixelHead:
         self.envelope = SafetyEnvelope.from_profile(profile, self.tick_s)
         self.bus = DynamixelBus(self.port_path, profile.baud_rate, profile.max_retries)
         self.fault: str | None = None
+        self.polls = 0                    # state reads started by the reader thread
         self.hardware_events: list[HardwareEvent] = []
         self.fault_event = threading.Event()
         self._state: JointState | None = None
@@ -447,6 +449,7 @@ class DynamixelHead:
         now = time.monotonic()
         if self.fault is not None:
             return
+        self.polls += 1
         self._keepalive(now)
         data, errors = self.bus.sync_read(self._state_start, self._state_len, self.ids)
         now = time.monotonic()
@@ -491,7 +494,7 @@ class DynamixelHead:
                 self._on_hardware_error(j, status, now)
 
     def _on_hardware_error(self, j: Joint, status: int, now: float) -> None:
-        event = HardwareEvent(now, j.name, j.dxl_id, status)
+        event = HardwareEvent(now, j.name, j.dxl_id, status, self.polls)
         self.hardware_events.append(event)
         self.stats.hardware_errors += 1
         log.error("servo %s: hardware error %s (status 0x%02X)", j.label, event.bits, status)

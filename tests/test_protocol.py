@@ -197,7 +197,8 @@ def test_stuffing_round_trips_and_hides_the_header(body: bytes) -> None:
 
 packets = st.builds(
     lambda i, inst, params: p.Packet(i, inst, params),
-    st.integers(0, 0xFE), st.sampled_from([1, 2, 3, 0x55, 0x82, 0x83]), stuffy_bytes)
+    st.integers(0, p.MAX_ID) | st.just(p.BROADCAST_ID),  # 0xFD and 0xFF are not IDs
+    st.sampled_from([1, 2, 3, 0x55, 0x82, 0x83]), stuffy_bytes)
 
 
 def _header_fragment(draw_bytes: bytes) -> bytes:
