@@ -16,9 +16,12 @@ def xcorr_lag_s(reference: np.ndarray, delayed: np.ndarray, fs: float,
                 max_lag_s: float = 0.3) -> float:
     """Delay of ``delayed`` behind ``reference`` by cross-correlation, in seconds.
 
-    Both signals are mean-removed; the peak of their cross-correlation over lags
-    0..max_lag_s (either sign) is refined by a parabola through its neighbours, so the
-    result has sub-sample resolution. A constant signal has no measurable lag: 0.0.
+    Both signals are mean-removed. The reference is cut to a fixed central segment (``max_lag``
+    samples short of both ends) and slid along ``delayed``, so every lag sums the same number
+    of products: normalising a full cross-correlation by its overlap instead biases the peak
+    of slow signals (a 0.5 Hz sine read 12 ms late). The peak over lags -max_lag..max_lag is
+    refined by a parabola through its neighbours, for sub-sample resolution. A constant
+    signal has no measurable lag: 0.0.
 
     Args:
         reference: 1-D signal.
@@ -34,13 +37,12 @@ def xcorr_lag_s(reference: np.ndarray, delayed: np.ndarray, fs: float,
     n = len(a)
     if n != len(b):
         raise ValueError(f"signals differ in length: {n} vs {len(b)}")
-    if n < 3 or not np.any(a) or not np.any(b):
+    max_lag = min(round(max_lag_s * fs), (n - 3) // 3)
+    if max_lag < 1 or not np.any(a) or not np.any(b):
         return 0.0
-    max_lag = min(int(round(max_lag_s * fs)), n - 2)
+    seg = a[max_lag: n - max_lag]
     lags = np.arange(-max_lag, max_lag + 1)
-    # Normalised by the overlap length so that long lags are not penalised for overlapping less.
-    corr = np.array([np.dot(a[: n - k], b[k:]) / (n - k) if k >= 0 else
-                     np.dot(a[-k:], b[: n + k]) / (n + k) for k in lags])
+    corr = np.array([np.dot(seg, b[max_lag + k: n - max_lag + k]) for k in lags])
     i = int(np.argmax(corr))
     shift = 0.0
     if 0 < i < len(corr) - 1:
@@ -49,6 +51,20 @@ def xcorr_lag_s(reference: np.ndarray, delayed: np.ndarray, fs: float,
         if denom < 0:
             shift = 0.5 * (y0 - y2) / denom
     return float((lags[i] + shift) / fs)
+
+
+def tracking_lag_s(commanded: np.ndarray, simulated: np.ndarray, fs: float) -> float:
+    """Lag of a joint behind its targets: cross-correlation of the two angular velocities.
+
+    Velocities, not angles: head motion is mostly slow drift, whose broad correlation peak
+    makes an angle-based lag swing by tens of ms between recordings; the gestures, which
+    carry the timing, dominate the velocity. Falls back to angles for a constant velocity.
+    """
+    dc = np.diff(np.asarray(commanded, dtype=float))
+    ds = np.diff(np.asarray(simulated, dtype=float))
+    if np.ptp(dc) > 0 and np.ptp(ds) > 0:
+        return xcorr_lag_s(dc, ds, fs)
+    return xcorr_lag_s(commanded, simulated, fs)
 
 
 def tracking_report(commanded: np.ndarray, simulated: np.ndarray, fs: float,
@@ -64,7 +80,8 @@ def tracking_report(commanded: np.ndarray, simulated: np.ndarray, fs: float,
         upper: joint upper limits (rad).
 
     Returns:
-        ``{joint: {"rms_error_deg", "max_error_deg", "lag_ms", "limit_excursion_deg"}}``.
+        ``{joint: {"rms_error_deg", "max_error_deg", "lag_ms", "limit_excursion_deg"}}``;
+        the lag is :func:`tracking_lag_s`.
     """
     commanded = np.asarray(commanded, dtype=float)
     simulated = np.asarray(simulated, dtype=float)
@@ -73,7 +90,7 @@ def tracking_report(commanded: np.ndarray, simulated: np.ndarray, fs: float,
         err = simulated[:, j] - commanded[:, j]
         row = {"rms_error_deg": float(np.degrees(np.sqrt(np.mean(err ** 2)))),
                "max_error_deg": float(np.degrees(np.max(np.abs(err)))),
-               "lag_ms": 1000.0 * xcorr_lag_s(commanded[:, j], simulated[:, j], fs)}
+               "lag_ms": 1000.0 * tracking_lag_s(commanded[:, j], simulated[:, j], fs)}
         if lower is not None and upper is not None:
             below = np.max(lower[j] - simulated[:, j])
             above = np.max(simulated[:, j] - upper[j])

@@ -139,9 +139,8 @@ class MujocoHead:
     def advance(self, ticks: int = 1) -> None:
         """Run ``ticks`` control ticks; the servos act on what the bus delivered by then."""
         for _ in range(ticks):
+            # the pipe holds the last bus_delay_ticks writes; the oldest one arrives now
             if self._pipe and len(self._pipe) > self.bus_delay_ticks:
-                self.data.ctrl[self._act] = self._pipe.popleft()
-            elif self._pipe and self.bus_delay_ticks == 0:
                 self.data.ctrl[self._act] = self._pipe.popleft()
             mujoco.mj_step(self.model, self.data, nstep=self.steps_per_tick)
             self.ticks += 1

@@ -108,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def replay_in_viewer(result, profile) -> None:  # noqa: ANN001 (sim.playback types, lazy)
+def replay_in_viewer(result, profile) -> None:
     """Replay the simulated heads' motion in real time in MuJoCo's passive viewer."""
     import mujoco
     import mujoco.viewer

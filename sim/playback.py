@@ -151,7 +151,7 @@ def windowed_sparc(speed: np.ndarray, fs: float, window_s: float = SPARC_WINDOW_
     from controller.metrics import sparc
 
     speed = np.asarray(speed, dtype=float)
-    w = int(round(window_s * fs))
+    w = round(window_s * fs)
     if len(speed) <= w:
         return sparc(speed, fs)
     values = [sparc(speed[i:i + w], fs) for i in range(0, len(speed), w)
@@ -289,7 +289,7 @@ def video_frames(runs: list[HeadRun], profile: RobotProfile, n_frames: int, fps:
         for i in frames:
             images = []
             for run, renderer in zip(runs, renderers, strict=True):
-                k = min(int(round(i * FRAME_RATE_HZ / fps)), len(run.positions) - 1)
+                k = min(round(i * FRAME_RATE_HZ / fps), len(run.positions) - 1)
                 qpos = np.zeros(renderer.model.nq)
                 qpos[qadr] = run.positions[k]
                 images.append(renderer.render_pose(qpos))
@@ -412,7 +412,7 @@ def playback(input_path: str | Path, config: PipelineConfig, profile: RobotProfi
 
 def frames_for(duration_s: float, fps: float) -> int:
     """Number of video frames :func:`playback` writes for a duration."""
-    return max(1, int(round(duration_s * fps)))
+    return max(1, round(duration_s * fps))
 
 
 __all__ = ["HeadRun", "PlaybackResult", "format_table", "frames_for", "head_metrics",

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 
-import sim  # noqa: F401  (selects MUJOCO_GL before mujoco is imported)
+import sim
 
 import mujoco  # isort: skip
 import numpy as np

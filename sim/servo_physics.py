@@ -14,6 +14,7 @@ No extra bus delay is added here: on the virtual bus the delay is the bus's own.
 from __future__ import annotations
 
 import math
+import time
 from typing import TYPE_CHECKING
 
 import mujoco
@@ -32,9 +33,14 @@ class MujocoServoPhysics:
     Args:
         profile: robot profile; servo index i is joint ``JOINTS[i]`` (pan, tilt, roll).
         initial: initial shaft angles; default = the profile's neutral pose.
+        record: keep the joint angles of every physics step with their wall-clock time
+            (``time.monotonic`` at the end of the step, as the bus advances physics to "now"),
+            for measuring what the head did during a hardware-in-the-loop run
+            (:meth:`recording`).
     """
 
-    def __init__(self, profile: RobotProfile, initial: list[float] | None = None) -> None:
+    def __init__(self, profile: RobotProfile, initial: list[float] | None = None, *,
+                 record: bool = False) -> None:
         self.model = load_model(profile)
         self.data = mujoco.MjData(self.model)
         self._qadr, self._dadr, self._act = joint_ids(self.model)
@@ -63,6 +69,9 @@ class MujocoServoPhysics:
         self._prof_v = np.zeros(n)
         self._prof_a = np.zeros(n)
         self._carry = 0.0
+        self._record = bool(record)
+        self._rec_t: list[float] = []
+        self._rec_q: list[np.ndarray] = []
         for i in range(n):
             self._apply_torque(i)
 
@@ -98,10 +107,15 @@ class MujocoServoPhysics:
         self._carry += dt
         n = int(self._carry / self._h + 1e-9)
         self._carry -= n * self._h
-        for _ in range(n):
+        now = time.monotonic() if self._record else 0.0
+        for k in range(n):
             self._advance_setpoints()
             self.data.ctrl[self._act] = self._setpoint
             mujoco.mj_step(self.model, self.data)
+            if self._record:
+                # the bus steps physics up to "now": step k of n ended (n - 1 - k) steps ago
+                self._rec_t.append(now - (n - 1 - k) * self._h - self._carry)
+                self._rec_q.append(self.data.qpos[self._qadr].copy())
         if not np.all(np.isfinite(self.data.qpos)):
             raise RuntimeError(f"MuJoCo head diverged at t = {self.data.time:.3f} s")
 
@@ -120,6 +134,12 @@ class MujocoServoPhysics:
     def sim_time(self) -> float:
         """Simulated seconds so far."""
         return float(self.data.time)
+
+    def recording(self) -> tuple[np.ndarray, np.ndarray]:
+        """(times (n,) in ``time.monotonic`` seconds, joint angles (n, 3)) of every physics
+        step so far; empty unless constructed with ``record=True``."""
+        q = np.array(self._rec_q).reshape(-1, len(self._qadr))
+        return np.array(self._rec_t), q
 
     def joint_positions(self) -> np.ndarray:
         """Joint angles (pan, tilt, roll) of the simulated head, radians."""

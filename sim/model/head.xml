@@ -24,15 +24,15 @@
          forcerange = stall torque caps the drive, so the speed saturates at the no-load
          speed. kp here is the factory P gain converted (README); the backend overrides it. -->
     <default class="XL330-M288">
-      <joint damping="0.048" armature="0.0021" frictionloss="0.004"/>
+      <joint damping="0.048" armature="0.0021" frictionloss="0.004" solreflimit="0.004 1"/>
       <position kp="1.20" kv="0" forcerange="-0.52 0.52"/>
     </default>
     <default class="XL430-W250">
-      <joint damping="0.235" armature="0.0050" frictionloss="0.011"/>
+      <joint damping="0.235" armature="0.0050" frictionloss="0.011" solreflimit="0.004 1"/>
       <position kp="5.52" kv="0" forcerange="-1.5 1.5"/>
     </default>
     <default class="XM430-W350">
-      <joint damping="0.851" armature="0.045" frictionloss="0.030"/>
+      <joint damping="0.851" armature="0.045" frictionloss="0.030" solreflimit="0.004 1"/>
       <position kp="18.9" kv="0" forcerange="-4.1 4.1"/>
     </default>
     <default class="servo_case">

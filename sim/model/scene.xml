@@ -8,25 +8,32 @@
   <statistic center="0 0 0.33" extent="0.35"/>
 
   <visual>
-    <!-- 1024 shadow map and no MSAA: default shadows are ~5x slower offscreen (DESIGN.md) -->
-    <quality shadowsize="1024" offsamples="0"/>
+    <!-- No MSAA, coarse sphere tessellation and no shadows (the key light casts none): on a
+         software renderer (llvmpipe) shadows cost 3x, the default 0.05 m grid of the planes
+         2x (sim/model/README.md, "Rendering"); shadowsize applies if a light is made to cast. -->
+    <quality shadowsize="1024" offsamples="0" numslices="16" numstacks="10"/>
     <global offwidth="640" offheight="480" azimuth="150" elevation="-12"/>
     <headlight ambient="0.35 0.35 0.35" diffuse="0.35 0.35 0.35" specular="0.1 0.1 0.1"/>
     <rgba haze="0.15 0.25 0.35 1"/>
   </visual>
 
   <asset>
-    <texture type="skybox" builtin="gradient" rgb1="0.42 0.55 0.68" rgb2="0.05 0.07 0.10"
-             width="256" height="256"/>
     <texture type="2d" name="floor" builtin="checker" mark="edge" rgb1="0.30 0.32 0.35"
              rgb2="0.22 0.24 0.27" markrgb="0.5 0.5 0.5" width="256" height="256"/>
     <material name="floor" texture="floor" texuniform="true" texrepeat="8 8"/>
+    <material name="backdrop" rgba="0.30 0.40 0.52 1" specular="0" shininess="0"/>
   </asset>
 
   <worldbody>
-    <geom name="floor" type="plane" size="0 0 0.05" material="floor" group="1"/>
+    <geom name="floor" type="plane" size="0 0 1" material="floor" group="1"/>
+    <!-- Backdrop walls behind the head instead of a skybox: a textured skybox fills every
+         pixel and halves the frame rate of a software renderer (sim/model/README.md). -->
+    <geom name="backdrop_back" type="plane" size="3 3 1" pos="-1.2 0 0" zaxis="1 0 0"
+          material="backdrop" group="1"/>
+    <geom name="backdrop_side" type="plane" size="3 3 1" pos="0 -1.2 0" zaxis="0 1 0"
+          material="backdrop" group="1"/>
     <light name="key" pos="0.9 0.5 1.2" dir="-0.6 -0.35 -0.7" directional="true"
-           castshadow="true" diffuse="0.55 0.55 0.52"/>
+           castshadow="false" diffuse="0.55 0.55 0.52"/>
     <light name="fill" pos="0.4 -0.9 0.8" dir="-0.3 0.7 -0.5" directional="true"
            castshadow="false" diffuse="0.25 0.26 0.30"/>
     <!-- front: face-on at eye height; three_quarter: 45 degrees to the head's left, above -->

@@ -1,0 +1,72 @@
+"""Shared set-up of the simulated-head tests (tests/test_sim_*.py)."""
+
+from __future__ import annotations
+
+import dataclasses
+import wave
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controller.config import REPO_ROOT, load_config, load_profile, resolve_path
+from controller.driver import JOINT_ORDER
+
+XL430_PROFILE = REPO_ROOT / "config/robots/xl430_head.toml"
+RECORDED_MOTION = Path(__file__).resolve().parent / "data" / "sim_recorded_motion.csv"
+SAMPLE_SPEECH = REPO_ROOT / "sim/assets/sample_speech.wav"
+# Position P gain of an XL430-W250 head tuned to follow speech-like motion within 30 ms: the
+# shipped profile's P 800 lags ~60 ms (sim/model/README.md, "What the gains mean").
+TUNED_P_GAIN = 5000
+
+
+def tuned_xl430(p_gain: int = TUNED_P_GAIN):
+    """The shipped XL430-W250 head profile with a stiffer position loop on every joint."""
+    profile = load_profile(XL430_PROFILE)
+    joints = {n: dataclasses.replace(profile.joint(n), p_gain=p_gain) for n in JOINT_ORDER}
+    return dataclasses.replace(profile, joints=joints)
+
+
+def shipped_models_config(overrides: dict | None = None):
+    """The default config when the shipped models exist, else a skip naming the missing file
+    (a failure under HEADSYNC_NO_SKIP=1)."""
+    config = load_config(overrides=overrides)
+    for pair in (config.models.paper, config.models.low_latency):
+        for rel in (pair.regressor, pair.postfilter):
+            path = resolve_path(rel)
+            if not path.is_file():
+                pytest.skip(f"{path} missing: the shipped models come from `make train`")
+    return config
+
+
+def speech_clip(out: Path, start_s: float, seconds: float, lead_silence_s: float = 0.0
+                ) -> tuple[Path, np.ndarray]:
+    """Write ``seconds`` of the shipped speech sample from ``start_s``, after
+    ``lead_silence_s`` of silence, as a 16 kHz mono WAV; return its path and samples."""
+    with wave.open(str(SAMPLE_SPEECH), "rb") as w:
+        rate = w.getframerate()
+        assert rate == 16000 and w.getnchannels() == 1 and w.getsampwidth() == 2
+        pcm = np.frombuffer(w.readframes(w.getnframes()), dtype="<i2")
+    seg = pcm[int(start_s * rate): int((start_s + seconds) * rate)]
+    seg = np.concatenate([np.zeros(int(lead_silence_s * rate), dtype="<i2"), seg])
+    with wave.open(str(out), "wb") as w:
+        w.setnchannels(1)
+        w.setsampwidth(2)
+        w.setframerate(rate)
+        w.writeframes(seg.tobytes())
+    return out, seg.astype(np.float32) / 32768.0
+
+
+def speech_onsets(audio: np.ndarray, rate: int = 16000, min_silence_s: float = 0.5,
+                  threshold: float = 0.02) -> list[float]:
+    """Times (s) where sound starts after at least ``min_silence_s`` of near silence."""
+    hop = rate // 100
+    env = np.array([np.max(np.abs(audio[i:i + hop])) for i in range(0, len(audio) - hop, hop)])
+    loud = env > threshold
+    onsets, quiet = [], int(min_silence_s * 100)
+    run = quiet
+    for k, on in enumerate(loud):
+        if on and run >= quiet:
+            onsets.append(k / 100)
+        run = 0 if on else run + 1
+    return onsets
