@@ -30,6 +30,16 @@ def tuned_xl430(p_gain: int = TUNED_P_GAIN):
 def shipped_models_config(overrides: dict | None = None):
     """The default config when the shipped models exist, else a skip naming the missing file
     (a failure under HEADSYNC_NO_SKIP=1)."""
+    import os
+
+    dev = os.environ.get("HEADSYNC_DEV_MODELS")  # TEMPORARY, removed before the final commit
+    if dev:
+        over = {"models": {"paper": {"regressor": f"{dev}/regressor.onnx",
+                                     "postfilter": f"{dev}/postfilter.onnx"},
+                           "low_latency": {"regressor": f"{dev}/regressor_lowlatency.onnx",
+                                           "postfilter": f"{dev}/postfilter_lowlatency.onnx"}}}
+        from controller.settings import merge
+        overrides = merge(over, overrides or {})
     config = load_config(overrides=overrides)
     for pair in (config.models.paper, config.models.low_latency):
         for rel in (pair.regressor, pair.postfilter):
@@ -70,3 +80,41 @@ def speech_onsets(audio: np.ndarray, rate: int = 16000, min_silence_s: float = 0
             onsets.append(k / 100)
         run = 0 if on else run + 1
     return onsets
+
+
+def config_toml(path: Path, config, extra: str = "") -> Path:
+    """A user config for ``headsync sim --config`` naming ``config``'s model files."""
+    lines = []
+    models = config.models
+    for section, pair in (("paper", models.paper), ("low_latency", models.low_latency)):
+        lines += [f"[models.{section}]", f'regressor = "{resolve_path(pair.regressor)}"',
+                  f'postfilter = "{resolve_path(pair.postfilter)}"', ""]
+    path.write_text("\n".join(lines) + extra)
+    return path
+
+
+def mp4_streams(path: Path) -> dict[str, dict]:
+    """Codec, start, duration (s) and frame count of each stream of an MP4 (PyAV)."""
+    av = pytest.importorskip("av", reason="PyAV (the sim extra) reads the MP4's streams")
+    out = {}
+    with av.open(str(path)) as container:
+        for s in container.streams:
+            tb = float(s.time_base)
+            out[s.type] = {"codec": s.codec_context.name,
+                           "start_s": (s.start_time or 0) * tb,
+                           "duration_s": s.duration * tb if s.duration else float("nan"),
+                           "frames": s.frames,
+                           "rate": s.codec_context.sample_rate if s.type == "audio"
+                           else float(s.average_rate)}
+    return out
+
+
+def mp4_audio(path: Path) -> tuple[np.ndarray, int]:
+    """The audio track of an MP4 decoded to mono float samples, and its rate."""
+    av = pytest.importorskip("av", reason="PyAV (the sim extra) decodes the MP4's audio")
+    chunks, rate = [], 0
+    with av.open(str(path)) as container:
+        for frame in container.decode(audio=0):
+            rate = frame.sample_rate
+            chunks.append(frame.to_ndarray().astype(np.float64).mean(axis=0))
+    return np.concatenate(chunks), rate
