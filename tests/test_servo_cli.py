@@ -249,3 +249,13 @@ def test_write_profile_refuses_a_result_that_is_not_a_profile(tmp_path) -> None:
         write_profile(path, values)
     assert path.read_text() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.toml"]
+
+
+def test_servo_set_baud_moves_the_servo_to_the_new_rate(vbus, capsys) -> None:
+    assert main(["servo", "--port", vbus.port_path, "--id", "3", "set-baud", "57600"]) == 0
+    assert "baud_rate = 57600" in capsys.readouterr().out
+    assert vbus.servo(3).baud == 57600
+    assert main(["scan", "--port", vbus.port_path, "--baud", "57600"]) == 0
+    rows = [line.split() for line in capsys.readouterr().out.splitlines()
+            if line.strip()[:1].isdigit()]
+    assert [(r[0], r[-1]) for r in rows] == [("3", "57600")]

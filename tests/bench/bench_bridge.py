@@ -131,10 +131,42 @@ def wire_rates() -> tuple[float, float, float, float]:
     return rate, limit, rtt, rtt_wire
 
 
+def hardware_error_latency(repeats: int = 10) -> list[float]:
+    """Seconds from a hardware error latched on a servo to the driver's HardwareEvent, at a
+    random phase of the 20 Hz read cycle each time (in-process bus)."""
+    import random
+
+    from firmware_bridge.tables import HardwareError
+
+    profile = load_profile(PROFILE_PATH)
+    rng = random.Random(1)
+    out = []
+    for _ in range(repeats):
+        with VirtualBus(profile) as vb:
+            head = DynamixelHead(profile, None, vb.port_path)
+            head.start()
+            try:
+                deadline = time.monotonic() + 0.2 + rng.uniform(0.0, 0.05)
+                while time.monotonic() < deadline:
+                    head.write_targets(np.zeros(3))
+                    time.sleep(0.01)
+                t0 = time.monotonic()
+                vb.raise_hardware_error(2, HardwareError.OVERLOAD)
+                while not head.hardware_events and time.monotonic() - t0 < 1.0:
+                    time.sleep(0.001)
+                if head.hardware_events:
+                    out.append(head.hardware_events[0].t - t0)
+            finally:
+                head.fault = "bench done"
+                head.stop()
+    return out
+
+
 def run() -> list[dict]:
     cpu, runs, timeouts = controller_cpu(sdk_reads=False)
     cpu_sdk, runs_sdk, _ = controller_cpu(sdk_reads=True)
     rate, limit, rtt, rtt_wire = wire_rates()
+    hw = hardware_error_latency()
     detail = (f"median of {REPEATS} runs of {RUN_S:.0f} s; runs "
               f"{', '.join(f'{x:.2f}' for x in runs)}; status timeouts {timeouts}")
     return [
@@ -150,6 +182,10 @@ def run() -> list[dict]:
         {"group": "bridge", "name": "state sync read round trip (3 servos)",
          "value": 1e3 * rtt, "unit": "ms",
          "detail": f"median of 200; wire time at 1 Mbps {1e3 * rtt_wire:.2f} ms"},
+        {"group": "bridge", "name": "hardware error -> driver event (20 Hz reads)",
+         "value": 1e3 * statistics.median(hw), "unit": "ms", "target": "<= 100",
+         "ok": len(hw) == 10 and max(hw) <= 0.1,
+         "detail": f"median of {len(hw)} at random phases; max {1e3 * max(hw):.0f} ms"},
     ]
 
 
