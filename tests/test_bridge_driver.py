@@ -440,3 +440,23 @@ def test_an_exception_in_the_with_block_still_ramps_and_releases(vbus) -> None:
         1 / 0  # noqa: B018
     _assert_ramped_to_neutral(vbus, 1, rad_to_ticks(0.3))
     assert torques(vbus) == [False, False, False]
+
+
+# --- the MuJoCo head behind the bus ---------------------------------------------------------
+
+
+def test_mujoco_head_behind_the_bus_follows_the_driver() -> None:
+    pytest.importorskip("mujoco")
+    with VirtualBus(PROFILE, physics="mujoco") as vbus:
+        head = DynamixelHead(PROFILE, None, vbus.port_path)
+        head.start()
+        try:
+            goal = np.array([0.4, 0.2, -0.1])
+            head.ramp_to(goal, 0.5)
+            time.sleep(0.4)
+            # A real head under gravity: it gets there, within the position loop's droop.
+            np.testing.assert_allclose(head.read_state().position_rad, goal, atol=0.05)
+            assert head.fault is None
+        finally:
+            head.stop()
+        assert all_limp(vbus)
