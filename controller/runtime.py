@@ -13,7 +13,9 @@ Threads and queues:
 Each tick drains all audio that has arrived (audio ahead of the loop is consumed at once),
 pushes it through the pipeline, and writes one target. Motion frames are scheduled by
 presentation time: frame *i* is due at ``capture time of its centre sample + D``, where the
-presentation delay ``D = look-ahead of the stages + one audio block + runtime.latency_margin_ms``
+presentation delay ``D = look-ahead of the stages + one audio block + the source's delivery
+margin (``delivery_margin_s``: 0 for files, one block for a microphone) +
+runtime.latency_margin_ms``
 is the earliest time every frame can be ready. The tick grid is phase-aligned to the frames'
 presentation times when the first audio block arrives, so the measured latency is ``D`` plus
 the wake-up jitter, and ``--play-audio`` can delay the sound by exactly ``D``.
@@ -36,6 +38,7 @@ summary are written in every case. Failures are re-raised as
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -136,10 +139,8 @@ class AudioFeeder:
                     self.queue.put_nowait(block)
                 except queue.Full:
                     # The loop has stalled: keep the newest audio, drop the oldest.
-                    try:
+                    with contextlib.suppress(queue.Empty):
                         self.queue.get_nowait()
-                    except queue.Empty:
-                        pass
                     self.overflows += 1
                     self.queue.put_nowait(block)
         except BaseException as exc:  # reported to the control loop, which goes to safe pose
@@ -195,7 +196,7 @@ class Runtime:
         meta: Run description for the summary and telemetry (mode, backend, input, filter).
         telemetry_path: CSV telemetry file, or None.
         summary_path: Summary JSON written at exit, or None.
-        player: Optional delayed audio player with ``play(block)``, ``start()`` and
+        player: Optional delayed audio player with ``push(block)``, ``start()`` and
             ``close()``; it is fed every block in the audio thread.
         duration_s: Stop after this long of streaming (None: until the input ends or a signal).
         status: Status line (default: stderr).
@@ -222,7 +223,12 @@ class Runtime:
         self.neutral = np.array([profile.joint(j).neutral_rad for j in JOINT_ORDER])
         self.lookahead_ms = float(pipeline.lookahead_ms)
         self.breakdown = {k: float(v) for k, v in pipeline.lookahead_breakdown().items()}
-        self.delay_s = (self.lookahead_ms + config.audio.block_ms + rt.latency_margin_ms) / 1e3
+        # The source's own delivery latency beyond one block (a microphone's blocks arrive a
+        # few ms after their last sample was captured; a file's at once).
+        source_ms = 1e3 * float(getattr(source, "delivery_margin_s", 0.0) or 0.0)
+        self.delay_breakdown = {"lookahead": self.lookahead_ms, "block": config.audio.block_ms,
+                                "source": source_ms, "margin": rt.latency_margin_ms}
+        self.delay_s = sum(self.delay_breakdown.values()) / 1e3
         self.meta.setdefault("late_policy", self.policy)
         self._telemetry = None
         if telemetry_path:
@@ -232,7 +238,7 @@ class Runtime:
                 "presentation_delay_ms": self.delay_s * 1e3,
                 "control_rate_hz": rt.control_rate_hz})
         self.feeder = AudioFeeder(source, config.audio.queue_blocks,
-                                  on_block=player.play if player is not None else None)
+                                  on_block=player.push if player is not None else None)
         # --- state ---
         self._stop_reason: str | None = None
         self._deadline = 0.0
@@ -241,7 +247,7 @@ class Runtime:
         self._last_wake: float | None = None
         self._skip_period = False
         self._pending: deque[_Pending] = deque()
-        self._max_pending = int(math.ceil(self.delay_s / self.dt)) + config.audio.queue_blocks + 50
+        self._max_pending = math.ceil(self.delay_s / self.dt) + config.audio.queue_blocks + 50
         self._last_target = self.neutral.copy()
         self._last_sent = self.neutral.copy()
         self._stream_start: float | None = None
@@ -251,6 +257,7 @@ class Runtime:
         self.frames_produced = 0
         self.late_frames = 0
         self.dropped_frames = 0
+        self.dropped_by: dict[str, int] = {}  # late, superseded, overflow, stop
         self.held_ticks = 0
         self.overruns = 0
         self.latencies_ms: list[float] = []
@@ -306,6 +313,7 @@ class Runtime:
             log.error("run failed: %s; bringing the head to its safe pose", exc)
         finally:
             self.feeder.stop()
+            self._discard_pending()
             if started:
                 self._shutdown(error)
             self._restore_signals(old_handlers)
@@ -463,8 +471,14 @@ class Runtime:
         self._record(row)
         self._maybe_status(t_written)
 
+    def _discard_pending(self) -> None:
+        """Frames still waiting when the run stops are recorded as dropped ("stop")."""
+        while self._pending:
+            self._drop(self._pending.popleft(), "stop")
+
     def _drop(self, f: _Pending, why: str) -> None:
         self.dropped_frames += 1
+        self.dropped_by[why] = self.dropped_by.get(why, 0) + 1
         log.debug("dropped frame %d (%s)", f.index, why)
         self._record(TickRow(tick=self._tick, t=time.monotonic(), phase="dropped", frame=f.index,
                              t_capture=f.t_capture, energy=f.energy, raw=f.raw, filt=f.filtered,
@@ -580,12 +594,14 @@ class Runtime:
             "frames_produced": self.frames_produced,
             "late_frames": self.late_frames,
             "dropped_frames": self.dropped_frames,
+            "dropped_by": dict(self.dropped_by),
             "held_ticks": self.held_ticks,
             "overruns": self.overruns,
             "ticks": self._tick,
             "lookahead_ms": self.lookahead_ms,
             "lookahead_breakdown_ms": self.breakdown,
             "presentation_delay_ms": self.delay_s * 1e3,
+            "presentation_delay_breakdown_ms": self.delay_breakdown,
             "latency_ms": _stats(self.latencies_ms),
             "loop_jitter_ms": _stats(jitter),
             "loop_period_ms": {"mean": float(periods.mean()) if len(periods) else None},

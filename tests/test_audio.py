@@ -24,6 +24,7 @@ from controller.audio import (
     open_input,
 )
 from controller.audio.resample import StreamingResampler, ratio
+from controller.config import FeatureConfig
 from controller.errors import InputError, RuntimeFailure
 from controller.features import log_energy, mfcc
 from controller.stream import split_chunks
@@ -104,12 +105,20 @@ def test_resampled_file_gives_the_features_of_the_16k_original(tmp_path):
     x += 1e-3 * rng.standard_normal(SR)  # a recording's noise floor (no digital silence)
     wavfile.write(tmp_path / "a.wav", 48000, resample_poly(x, 3, 1).astype(np.float32))
     audio, info = load_wav(tmp_path / "a.wav")
-    assert info.sample_rate == 48000
-    # A 48 kHz copy of the same speech-band signal gives the same MFCC where there is speech
-    # (in the noise floor the two anti-aliasing filters remove the noise near 8 kHz).
+    assert info.sample_rate == 48000 and len(audio) == len(x)
     voiced = log_energy(x) > -40.0
     assert voiced.sum() > 30
-    assert np.max(np.abs(mfcc(audio)[voiced] - mfcc(x)[voiced])) < 0.5
+    # Up to 7 kHz the 48 kHz copy gives the 16 kHz original's MFCC where there is speech.
+    # Above that the anti-aliasing filters of the two conversions (resample_poly's Kaiser
+    # FIR: -1.9 dB at 7.5 kHz, -6 dB at 8 kHz) attenuate the top two mel bands, which hold
+    # only the noise floor here; that difference is the filter's, not a misread file.
+    passband = FeatureConfig(fmax_hz=7000.0)
+    diff = np.abs(mfcc(audio, passband)[voiced] - mfcc(x, passband)[voiced])
+    assert np.max(diff) < 0.1
+    # With the full band the difference stays within what two attenuated noise bands give
+    # (a few dB in 2 of 40 bands spread by the DCT), far below the speech-driven spread.
+    full = np.abs(mfcc(audio)[voiced] - mfcc(x)[voiced])
+    assert np.max(full) < 1.5 < np.std(mfcc(x)[voiced][:, 1])
 
 
 # --- load_wav: bad files ------------------------------------------------------------------

@@ -261,7 +261,7 @@ def test_microphone_disappearing_mid_run_goes_to_safe_pose_and_keeps_telemetry(m
                                                                                 tmp_path):
     mic = VanishingMic(speechlike(2.0), ok_blocks=60)
     rt, head = make_runtime(model_config, mic, tmp_path, mode="low-latency")
-    with pytest.raises(RuntimeFailure, match="audio input failed.*unplugged"):
+    with pytest.raises(RuntimeFailure, match=r"audio input failed.*unplugged"):
         rt.run()
     assert_safe_stop(head)
     assert mic.closed
@@ -345,5 +345,5 @@ def test_duration_limits_the_run(model_config, tmp_path):
 def test_missing_model_file_is_an_input_error_before_anything_runs(model_config, tmp_path):
     cfg = load_config(model_config, {"models": {"paper": {"regressor": str(tmp_path / "no.onnx"),
                                                            "postfilter": "x.onnx"}}})
-    with pytest.raises(InputError, match="no.onnx"):
+    with pytest.raises(InputError, match=r"no\.onnx"):
         build_pipeline(cfg, "paper")

@@ -7,11 +7,22 @@ overflow flags and blocks it had to drop (queue full) as counters for the consum
 which reports them. Dropped samples are replaced by zeros on the consumer side so that sample
 indices, and therefore timestamps, stay true.
 
-Timestamps: PortAudio's ``inputBufferAdcTime`` (the capture time of the block's first sample)
-is on the stream's clock; the callback also reads that clock (``currentTime``) and
-``time.monotonic()`` at the same moment, which maps the ADC time onto the monotonic clock
-block by block. When the host API gives no ADC time (0, or not plausibly before
-``currentTime``) the arrival time minus the block duration is used and counted.
+Timestamps (:class:`CaptureClock`): the device clock runs at its nominal rate, so the capture
+time of device frame ``f`` is ``origin + f / rate``; what has to be estimated is ``origin`` on
+the ``time.monotonic()`` clock. Two kinds of evidence exist. Arrival: the callback reads
+``time.monotonic()``, and a block cannot have been captured after it arrived, so every block
+bounds ``origin`` from above; the lowest bound seen (allowed to rise by 100 ppm for clock
+drift) is the *arrival envelope*. ADC time: PortAudio's ``inputBufferAdcTime`` (mapped to the
+monotonic clock through the callback's ``currentTime``) says how long before arrival the block
+was captured. Its lead over the envelope, clamped to [0, one block], is subtracted from the
+envelope; the smallest lead seen so far is kept, since a later ADC time that contradicts an
+earlier, larger claim shows that claim was not capture latency. Hence timestamps are smooth in
+the sample index, never later than the arrival, and follow the ADC by at most one block.
+Measured with PulseAudio's ALSA plugin: its ADC ages start at ~170 ms and stay there for up
+to 1.5 s, then drain to ~6 ms (less than the block itself, i.e. a capture after arrival),
+while arrivals stay on a steady 10 ms grid throughout; believing them would shift the
+timestamps by 160 ms mid-run. The clamp bounds that start-up error to one block. Blocks with no
+ADC time at all are counted (``untimed_blocks``).
 
 With PulseAudio's ALSA plugin the first stream opened in a process delivers its first block
 about 1.7 s after ``start`` (measured here); hence the separate, longer start-up timeout.
@@ -40,6 +51,7 @@ PORTAUDIO_HINT = "apt-get install libportaudio2"
 STARTUP_TIMEOUT_S = 5.0
 STALL_TIMEOUT_S = 1.0
 MAX_ADC_AGE_S = 2.0  # an ADC time further back than this from the callback is not believed
+DRIFT_PPM = 100.0  # device clock vs monotonic clock: beyond a typical crystal (20-50 ppm)
 
 
 def import_sounddevice() -> Any:
@@ -93,6 +105,50 @@ def resolve_device(device: str | int | None, kind: str = "input") -> tuple[int, 
     return int(info["index"]), dict(info)
 
 
+class CaptureClock:
+    """Capture time (monotonic s) of a capture device's frames; see the module docstring.
+
+    Args:
+        rate: device frames per second.
+        max_adc_lead_s: the largest ADC age beyond the arrival envelope that is believed
+            (one block).
+    """
+
+    def __init__(self, rate: float, max_adc_lead_s: float) -> None:
+        self.rate = float(rate)
+        self.max_adc_lead_s = float(max_adc_lead_s)
+        self._env: float | None = None
+        self._last_now = 0.0
+        self._adc_blocks = 0
+        self.lead_s = 0.0
+
+    def update(self, first_frame: int, frames: int, adc_age_s: float | None, now: float
+               ) -> float:
+        """Take one block's evidence; return the capture time of device frame ``first_frame``.
+
+        Args:
+            first_frame: index of the block's first frame in the stream.
+            frames: frames in the block.
+            adc_age_s: how long before ``now`` the ADC captured the first frame (None if the
+                host API gives no usable ADC time).
+            now: ``time.monotonic()`` when the block arrived.
+        """
+        bound = now - (first_frame + frames) / self.rate
+        if self._env is None:
+            self._env = bound
+        else:
+            self._env = min(self._env + DRIFT_PPM * 1e-6 * (now - self._last_now), bound)
+        self._last_now = now
+        if adc_age_s is not None:
+            adc_origin = now - adc_age_s - first_frame / self.rate
+            lead = min(max(self._env - adc_origin, 0.0), self.max_adc_lead_s)
+            # The smallest lead seen: an ADC time that contradicts an earlier, larger claim
+            # shows that claim was not capture latency.
+            self.lead_s = lead if self._adc_blocks == 0 else min(self.lead_s, lead)
+            self._adc_blocks += 1
+        return self._env - self.lead_s + first_frame / self.rate
+
+
 class MicSource(ConditionedSource):
     """Live microphone as an audio source.
 
@@ -115,6 +171,10 @@ class MicSource(ConditionedSource):
         self.device, self.device_info = resolve_device(device, "input")
         super().__init__(name=f"mic:{self.device_info['name']}")
         self.block_ms = block_ms
+        # How long after its last sample a block may reach the consumer: measured through
+        # PulseAudio's ALSA plugin, p99 7.8 ms and max 9.8 ms with 10 ms blocks. The runtime
+        # adds it to the presentation delay so such blocks are not late.
+        self.delivery_margin_s = max(block_ms, 10.0) / 1000.0
         self.startup_timeout_s = startup_timeout_s
         self.stall_timeout_s = stall_timeout_s
         self.device_rate, self.channels = self._pick_settings()
@@ -131,7 +191,7 @@ class MicSource(ConditionedSource):
         self._reported_dropped = 0
         self._next_frame = 0  # device frames accounted for by the consumer
         self._out_samples = 0  # 16 kHz samples yielded
-        self._last_t_block: tuple[int, float] | None = None  # (device frame, t) of latest block
+        self.clock: CaptureClock | None = None  # made when the stream's latency is known
         self._stream = None
         self._lock = threading.Lock()
         self.latency_s: float | None = None
@@ -191,15 +251,16 @@ class MicSource(ConditionedSource):
             self._stream = None
             raise RuntimeFailure(f"{self.name}: cannot open the input stream: {exc}") from exc
         self.latency_s = float(self._stream.latency)
+        self.clock = CaptureClock(self.device_rate, self._device_block / self.device_rate)
         log.info("%s: capturing at %d Hz, %d-frame blocks, reported input latency %.1f ms",
                  self.name, self.device_rate, self._device_block, 1000 * self.latency_s)
 
-    def _block_time(self, frames: int, adc: float, cur: float, now: float) -> float:
+    def _adc_age(self, adc: float, cur: float) -> float | None:
         age = cur - adc
         if adc > 0 and cur > 0 and 0.0 <= age <= MAX_ADC_AGE_S:
-            return now - age
+            return age
         self.stats.untimed_blocks += 1
-        return now - frames / self.device_rate
+        return None
 
     def _report_counters(self) -> None:
         overflows, dropped = self._cb_overflows, self._cb_dropped_frames
@@ -244,16 +305,15 @@ class MicSource(ConditionedSource):
     def _convert(self, data: np.ndarray, adc: float, cur: float, now: float,
                  frame_index: int) -> AudioBlock | None:
         frames = len(data)
-        t_block = self._block_time(frames, adc, cur, now)
         x = data[:, 0] if self.channels == 1 else data.mean(axis=1)
         gap = frame_index - self._next_frame
         if gap > 0:
             # Blocks dropped in the callback: zeros keep sample indices equal to time.
             x = np.concatenate([np.zeros(gap, np.float32), x])
-            t_block -= gap / self.device_rate
             self.stats.dropouts += round(gap * SAMPLE_RATE_HZ / self.device_rate)
-        self._next_frame = frame_index + frames
         first_frame = frame_index - max(gap, 0)
+        t_block = self.clock.update(first_frame, len(x), self._adc_age(adc, cur), now)
+        self._next_frame = frame_index + frames
         if self.resampler is None:
             out, start = x, first_frame
             t_capture = t_block

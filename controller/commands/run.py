@@ -67,29 +67,15 @@ def open_input(spec: str, config, realtime: bool = True):
     """The audio source named by ``--input``: ``mic``, ``tts:TEXT`` or a WAV path.
 
     Raises:
-        InputError: a missing or unreadable WAV file, empty TTS text.
+        InputError: a missing or unreadable WAV file, empty TTS text, an unknown device.
+        RuntimeFailure: PortAudio or espeak-ng missing.
     """
-    from pathlib import Path
-
+    from controller.audio import open_input as open_audio
     from controller.errors import InputError
 
-    if spec == "mic":
-        from controller.audio import MicSource
-
-        return MicSource(config.audio)
-    if spec.startswith("tts:"):
-        from controller.audio.tts import TtsSource
-
-        text = spec[4:].strip()
-        if not text:
-            raise InputError('--input tts: needs text, e.g. --input tts:"hello there"')
-        return TtsSource(text, realtime=realtime, block_ms=config.audio.block_ms)
-    from controller.audio.wav import WavSource
-
-    path = Path(spec)
-    if not path.is_file():
-        raise InputError(f"--input {spec}: no such file (use mic, a WAV file or tts:\"text\")")
-    return WavSource(path, realtime=realtime, block_ms=config.audio.block_ms)
+    if spec.startswith("tts:") and not spec[4:].strip():
+        raise InputError('--input tts: needs text, e.g. --input tts:"hello there"')
+    return open_audio(spec, config.audio, realtime=realtime)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -113,9 +99,10 @@ def run(args: argparse.Namespace) -> int:
     player = None
     try:
         if args.play_audio:
-            from controller.audio import DelayedPlayer
+            from controller.audio.playback import DelayedPlayer
 
-            player = DelayedPlayer(delay_s=0.0)
+            # The delay is the runtime's presentation delay, known once the runtime exists.
+            player = DelayedPlayer(delay_s=0.0, block_ms=config.audio.block_ms)
         driver = make_driver(config.runtime.backend, profile, config, args.port)
         meta = {"mode": mode, "backend": config.runtime.backend, "input": args.input,
                 "filter": config.filter.method, "profile": profile.name,

@@ -55,7 +55,7 @@ def plot_telemetry(tel, out: Path) -> None:
     ax.set_title(title.strip())
     ax = axes[1]
     raw, filt = tel.triple("raw"), tel.triple("filt")
-    for k, (name, color) in enumerate(zip(("rx pitch", "ry yaw", "rz roll"), "C0 C1 C2".split(),
+    for k, (name, color) in enumerate(zip(("rx pitch", "ry yaw", "rz roll"), ["C0", "C1", "C2"],
                                           strict=True)):
         ax.plot(t[run], np.degrees(raw[run, k]), color=color, lw=0.6, alpha=0.4)
         ax.plot(t[run], np.degrees(filt[run, k]), color=color, lw=1.2, label=name)
@@ -63,7 +63,7 @@ def plot_telemetry(tel, out: Path) -> None:
     ax.legend(loc="upper right", fontsize=8, ncol=3)
     ax = axes[2]
     sent, read = tel.triple("sent"), tel.triple("read")
-    for k, (name, color) in enumerate(zip(("pan", "tilt", "roll"), "C0 C1 C2".split(),
+    for k, (name, color) in enumerate(zip(("pan", "tilt", "roll"), ["C0", "C1", "C2"],
                                           strict=True)):
         ax.plot(t[written], np.degrees(sent[written, k]), color=color, lw=1.2, label=name)
         ax.plot(t[written], np.degrees(read[written, k]), color=color, lw=0.8, ls="--")
