@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import termios
 import threading
 import time
 from collections.abc import Iterable, Iterator, Sequence
@@ -45,6 +46,9 @@ BROADCAST_ID = 0xFE
 STATUS_OVERHEAD = 11
 SYNC_READ_OVERHEAD = 14      # instruction packet of a sync read, plus one byte per id
 SYSFS_USB_SERIAL = Path("/sys/bus/usb-serial/devices")
+# What a vanished port raises: pyserial's SerialException is an OSError, but its input flush
+# (the SDK's clearPort) lets termios.error through, which is not.
+PORT_ERRORS = (OSError, termios.error)
 # Slack on top of wire time and adapter latency before a status packet counts as missing:
 # covers the servo's processing and, on a virtual bus, the emulator thread being scheduled.
 REPLY_MARGIN_MS = 8.0
@@ -217,7 +221,7 @@ class DynamixelBus:
         """Close the port (idempotent)."""
         with self.lock:
             if self._port is not None and self._port.is_open:
-                with contextlib.suppress(OSError):
+                with contextlib.suppress(*PORT_ERRORS):
                     self._port.closePort()
             self._port = None
 
@@ -264,7 +268,7 @@ class DynamixelBus:
                     return call()
                 except CommunicationError as exc:
                     last = exc
-                except OSError as exc:  # the port went away under us
+                except PORT_ERRORS as exc:  # the port went away under us
                     raise CommunicationError(f"servo {dxl_id}: {what}: port error: {exc}",
                                              dxl_id) from exc
         assert last is not None
@@ -292,8 +296,12 @@ class DynamixelBus:
 
         if not retries:
             with self.lock:
-                self._drop_stale_input()
-                return call()
+                try:
+                    self._drop_stale_input()
+                    return call()
+                except PORT_ERRORS as exc:
+                    raise CommunicationError(f"servo {dxl_id}: ping: port error: {exc}",
+                                             dxl_id) from exc
         return self._retry("ping", dxl_id, call)
 
     def broadcast_ping(self) -> dict[int, tuple[int, int]]:
@@ -340,8 +348,11 @@ class DynamixelBus:
         if reg.eeprom:
             raise EepromLockedError(f"refusing a broadcast write of EEPROM register {reg.name}")
         with self.lock:
-            self._ph.writeTxOnly(self.port, BROADCAST_ID, reg.address, reg.size,
-                                 list(reg.encode(value)))
+            try:
+                self._ph.writeTxOnly(self.port, BROADCAST_ID, reg.address, reg.size,
+                                     list(reg.encode(value)))
+            except PORT_ERRORS as exc:
+                raise CommunicationError(f"broadcast write {reg.name}: port error: {exc}") from exc
         if reg.address == self._reg_torque.address:
             for dxl_id in self._torque:
                 self._torque[dxl_id] = bool(value)
@@ -360,7 +371,7 @@ class DynamixelBus:
                 # drop it, or the next read would parse it as its own reply.
                 time.sleep(self.reply_timeout_ms(2 * STATUS_OVERHEAD + reg.size) / 1000.0)
                 self.port.ser.reset_input_buffer()
-            except OSError as exc:
+            except PORT_ERRORS as exc:
                 raise CommunicationError(f"servo {dxl_id}: write {reg.name}: port error: "
                                          f"{exc}", dxl_id) from exc
 
@@ -472,7 +483,7 @@ class DynamixelBus:
                         self.stats.corrupt += 1
                     else:
                         self.stats.timeouts += 1
-            except OSError as exc:
+            except PORT_ERRORS as exc:
                 raise CommunicationError(f"{self.port_path}: port error during sync read: "
                                          f"{exc}") from exc
         return got, errs
@@ -501,7 +512,7 @@ class SyncWriter:
         with self._bus.lock:
             try:
                 result = self._group.txPacket()
-            except OSError as exc:
+            except PORT_ERRORS as exc:
                 raise CommunicationError(f"{self._bus.port_path}: port error: {exc}") from exc
         if result != self._bus._sdk.COMM_SUCCESS:
             raise CommunicationError(f"sync write {self._reg.name}: "

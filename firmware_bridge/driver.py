@@ -41,7 +41,7 @@ import numpy as np
 from controller.driver import JOINT_ORDER, DriverStats, JointState
 from controller.errors import InputError, RuntimeFailure
 from firmware_bridge import tables
-from firmware_bridge.bus import ALERT_BIT, BusError, DynamixelBus
+from firmware_bridge.bus import ALERT_BIT, PORT_ERRORS, BusError, DynamixelBus
 from firmware_bridge.safety import SafetyEnvelope
 from firmware_bridge.tables import HardwareError, Reg
 
@@ -245,7 +245,7 @@ class DynamixelHead:
         """Start-up failed part-way: make sure no servo is left under torque."""
         try:
             self.bus.broadcast_write(self.joints[0].reg(Reg.TORQUE_ENABLE), 0)
-        except (BusError, OSError) as exc:
+        except (BusError, *PORT_ERRORS) as exc:
             log.error("could not send torque off after a failed start: %s", exc)
         self.bus.close()
 
@@ -599,7 +599,7 @@ class DynamixelHead:
             # Broadcast, unacknowledged: it must work even when status packets are lost.
             try:
                 self.bus.broadcast_write(self.joints[0].reg(Reg.TORQUE_ENABLE), 0)
-            except (BusError, OSError) as exc:
+            except (BusError, *PORT_ERRORS) as exc:
                 log.error("could not send torque off: %s", exc)
         self.fault_event.set()
 
@@ -664,7 +664,7 @@ class DynamixelHead:
                                   j.label, exc)
                         try:
                             self.bus.broadcast_write(j.reg(Reg.TORQUE_ENABLE), 0)
-                        except (BusError, OSError):
+                        except (BusError, *PORT_ERRORS):
                             log.exception("broadcast torque off failed")
             else:
                 log.info("shutdown 'hold': torque stays on at the last goal")

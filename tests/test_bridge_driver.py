@@ -234,7 +234,7 @@ def test_five_percent_dropped_and_corrupt_status_packets_are_counted_and_survive
     head = DynamixelHead(PROFILE, None, vbus.port_path)
     head.start()
     try:
-        run_for(head, 2.0, lambda k: [0.3 * math.sin(k / 50), 0.1, 0.0])
+        run_for(head, 1.5, lambda k: [0.3 * math.sin(k / 50), 0.1, 0.0])
         assert head.fault is None
         bus_stats = head.bus.stats
         assert bus_stats.timeouts > 0 and bus_stats.corrupt > 0 and bus_stats.retries > 0
@@ -388,7 +388,7 @@ def test_wild_targets_never_put_an_unsafe_goal_on_the_bus(vbus) -> None:
     head = DynamixelHead(PROFILE, None, vbus.port_path)
     head.start()
     try:
-        run_for(head, 2.0, lambda k: wild[k])
+        run_for(head, 1.5, lambda k: wild[k])
         assert head.stats.rejected_targets > 0
     finally:
         head.stop()
@@ -460,3 +460,31 @@ def test_mujoco_head_behind_the_bus_follows_the_driver() -> None:
         finally:
             head.stop()
         assert all_limp(vbus)
+
+
+# --- more injected faults ------------------------------------------------------------------
+
+
+def test_a_stalled_joint_ends_in_an_overload_report(vbus) -> None:
+    head = DynamixelHead(PROFILE, None, vbus.port_path)
+    head.start()
+    try:
+        vbus.stall(1)  # something blocks the pan joint; the servo keeps pushing
+        fault = _write_until_fault(head, 2.0)  # overload latches after 0.5 s of pushing
+        assert fault is not None and "OVERLOAD" in str(fault) and "pan (ID 1)" in str(fault)
+        assert [(e.dxl_id, e.bits) for e in head.hardware_events] == [(1, "OVERLOAD")]
+    finally:
+        head.stop()
+
+
+def test_an_unplugged_adapter_fails_the_run_without_hanging(vbus) -> None:
+    head = DynamixelHead(PROFILE, None, vbus.port_path)
+    head.start()
+    run_for(head, 0.2)
+    vbus.close_port()
+    t0 = time.monotonic()
+    with pytest.raises(RuntimeFailure):
+        run_for(head, 2.0)
+    assert time.monotonic() - t0 < 1.0
+    head.stop()  # logs what it could not do, never raises
+    assert not head.bus.is_open

@@ -1,6 +1,6 @@
 """``headsync run --backend dynamixel`` end to end: the controller process drives the emulated
-servos through the unmodified dynamixel-sdk on a pty; SIGTERM ramps the head to neutral and
-lets it go.
+servos through the unmodified dynamixel-sdk on a pty; SIGTERM or Ctrl-C (SIGINT) ramps the head
+to neutral and lets it go.
 """
 
 from __future__ import annotations
@@ -39,7 +39,9 @@ def run_config(tmp_path_factory):
     return config, wav
 
 
-def test_sigterm_mid_run_ramps_to_neutral_and_releases_the_head(run_config, tmp_path) -> None:
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "Ctrl-C"])
+def test_a_signal_mid_run_ramps_to_neutral_and_releases_the_head(run_config, tmp_path,
+                                                                 sig) -> None:
     config, wav = run_config
     profile = load_profile(PROFILE_PATH)
     with VirtualBus(profile, physics="simple") as vbus:
@@ -53,7 +55,7 @@ def test_sigterm_mid_run_ramps_to_neutral_and_releases_the_head(run_config, tmp_
             # Streaming: torque on and goals arriving at 100 Hz.
             assert vbus.wait_for(lambda: vbus.goal_writes > 150, timeout=60), proc.stderr
             assert all(vbus.servo(i).torque for i in IDS)
-            proc.send_signal(signal.SIGTERM)
+            proc.send_signal(sig)
             _, err = proc.communicate(timeout=30)
         finally:
             if proc.poll() is None:
@@ -69,4 +71,4 @@ def test_sigterm_mid_run_ramps_to_neutral_and_releases_the_head(run_config, tmp_
         for i in IDS:
             ticks = [t for _, t in vbus.goal_log(i)]
             assert ticks[-1] == rad_to_ticks(0.0)
-        assert "SIGTERM" in (tmp_path / "summary.json").read_text()
+        assert sig.name in (tmp_path / "summary.json").read_text()
