@@ -33,10 +33,10 @@ class MujocoServoPhysics:
     Args:
         profile: robot profile; servo index i is joint ``JOINTS[i]`` (pan, tilt, roll).
         initial: initial shaft angles; default = the profile's neutral pose.
-        record: keep the joint angles of every physics step with their wall-clock time
-            (``time.monotonic`` at the end of the step, as the bus advances physics to "now"),
-            for measuring what the head did during a hardware-in-the-loop run
-            (:meth:`recording`).
+        record: keep the joint angles after every :meth:`step` with their wall-clock time
+            (``time.monotonic``: the bus advances physics to "now" on every packet, so at
+            least at the 100 Hz of the goal writes), for measuring what the head did during
+            a hardware-in-the-loop run (:meth:`recording`).
     """
 
     def __init__(self, profile: RobotProfile, initial: list[float] | None = None, *,
@@ -107,15 +107,24 @@ class MujocoServoPhysics:
         self._carry += dt
         n = int(self._carry / self._h + 1e-9)
         self._carry -= n * self._h
-        now = time.monotonic() if self._record else 0.0
-        for k in range(n):
-            self._advance_setpoints()
+        if n == 0:
+            return
+        if np.all(self._prof_v <= 0.0):
+            # No Profile Velocity: the set-point is the goal, so all n steps run in one call
+            # (this runs inside the bus thread, between a packet and its reply).
+            self._setpoint[:] = self._goal
+            self._sp_vel[:] = 0.0
             self.data.ctrl[self._act] = self._setpoint
-            mujoco.mj_step(self.model, self.data)
-            if self._record:
-                # the bus steps physics up to "now": step k of n ended (n - 1 - k) steps ago
-                self._rec_t.append(now - (n - 1 - k) * self._h - self._carry)
-                self._rec_q.append(self.data.qpos[self._qadr].copy())
+            mujoco.mj_step(self.model, self.data, nstep=n)
+        else:
+            for _ in range(n):
+                self._advance_setpoints()
+                self.data.ctrl[self._act] = self._setpoint
+                mujoco.mj_step(self.model, self.data)
+        if self._record:
+            # the bus steps physics up to "now", less the remainder carried to the next call
+            self._rec_t.append(time.monotonic() - self._carry)
+            self._rec_q.append(self.data.qpos[self._qadr].copy())
         if not np.all(np.isfinite(self.data.qpos)):
             raise RuntimeError(f"MuJoCo head diverged at t = {self.data.time:.3f} s")
 
@@ -136,8 +145,8 @@ class MujocoServoPhysics:
         return float(self.data.time)
 
     def recording(self) -> tuple[np.ndarray, np.ndarray]:
-        """(times (n,) in ``time.monotonic`` seconds, joint angles (n, 3)) of every physics
-        step so far; empty unless constructed with ``record=True``."""
+        """(times (n,) in ``time.monotonic`` seconds, joint angles (n, 3)) after every
+        :meth:`step` so far; empty unless constructed with ``record=True``."""
         q = np.array(self._rec_q).reshape(-1, len(self._qadr))
         return np.array(self._rec_t), q
 

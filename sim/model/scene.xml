@@ -10,7 +10,8 @@
   <visual>
     <!-- No MSAA, coarse sphere tessellation and no shadows (the key light casts none): on a
          software renderer (llvmpipe) shadows cost 3x, the default 0.05 m grid of the planes
-         2x (sim/model/README.md, "Rendering"); shadowsize applies if a light is made to cast. -->
+         2x, a textured floor 1.7x (sim/model/README.md, "Rendering"); shadowsize applies if
+         a light is made to cast. -->
     <quality shadowsize="1024" offsamples="0" numslices="16" numstacks="10"/>
     <global offwidth="640" offheight="480" azimuth="150" elevation="-12"/>
     <headlight ambient="0.35 0.35 0.35" diffuse="0.35 0.35 0.35" specular="0.1 0.1 0.1"/>
@@ -18,9 +19,7 @@
   </visual>
 
   <asset>
-    <texture type="2d" name="floor" builtin="checker" mark="edge" rgb1="0.30 0.32 0.35"
-             rgb2="0.22 0.24 0.27" markrgb="0.5 0.5 0.5" width="256" height="256"/>
-    <material name="floor" texture="floor" texuniform="true" texrepeat="8 8"/>
+    <material name="floor" rgba="0.27 0.29 0.32 1" specular="0.1"/>
     <material name="backdrop" rgba="0.30 0.40 0.52 1" specular="0" shininess="0"/>
   </asset>
 
