@@ -178,6 +178,7 @@ class DynamixelHead:
         self.bus = DynamixelBus(self.port_path, profile.baud_rate, profile.max_retries)
         self.fault: str | None = None
         self.polls = 0                    # state reads started by the reader thread
+        self.watchdog_trips = 0           # bus watchdog trips seen (and re-armed) while alive
         self.hardware_events: list[HardwareEvent] = []
         self.fault_event = threading.Event()
         self._state: JointState | None = None
@@ -459,6 +460,8 @@ class DynamixelHead:
         alerted = [i for i, e in errors.items() if e & ALERT_BIT]
         if alerted or now - self._last_hw_read >= HW_STATUS_BACKSTOP_S:
             self._read_hardware_status(alerted or self.ids, now)
+            if not alerted and self.profile.watchdog_ms:
+                self._check_watchdog()
         self._publish(data, now)
         self._check_silence(now)
         if self._recover_at:
@@ -492,6 +495,33 @@ class DynamixelHead:
             self._hw_status[j.index] = status
             if status and not previous and j.dxl_id not in self._recover_at:
                 self._on_hardware_error(j, status, now)
+
+    def _check_watchdog(self) -> None:
+        """Re-arm a bus watchdog that tripped while this process lives.
+
+        A host that stalls for longer than the watchdog period (swapping, an overloaded
+        machine) trips it: the servo stops and silently refuses every goal. The host is back,
+        so the joint restarts from where the servo stopped (the envelope then moves it on at
+        the velocity limit) instead of staying frozen for the rest of the run.
+        """
+        reg = self.joints[0].reg(Reg.BUS_WATCHDOG)
+        data, _ = self.bus.sync_read(reg.address, reg.size, self.ids)
+        for j in self.joints:
+            raw = data.get(j.dxl_id)
+            if raw is None or reg.decode(raw) != -1 or j.dxl_id in self._recover_at:
+                continue
+            self.watchdog_trips += 1
+            log.warning("servo %s: bus watchdog tripped (the host was silent for more than "
+                        "%d ms); re-arming it", j.label, self.profile.watchdog_ms)
+            with self._lock:
+                if self.fault is not None or self._stopped:
+                    return
+                self.bus.write(j.dxl_id, reg, 0)
+                present = self.bus.read(j.dxl_id, j.reg(Reg.PRESENT_POSITION))
+                self.envelope.reset_joint(j.index, j.angle(present))
+                self.bus.write(j.dxl_id, j.reg(Reg.GOAL_POSITION), present)
+                self.bus.write(j.dxl_id, reg,
+                               tables.watchdog_ms_to_units(self.profile.watchdog_ms))
 
     def _on_hardware_error(self, j: Joint, status: int, now: float) -> None:
         event = HardwareEvent(now, j.name, j.dxl_id, status, self.polls)

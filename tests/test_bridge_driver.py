@@ -194,7 +194,9 @@ def test_eeprom_write_with_torque_on_is_refused_by_servo_and_never_sent_by_drive
 
 def test_ten_seconds_of_motion_every_goal_arrives_in_order(vbus) -> None:
     motion = head_motion(10.0, seed=3)[:, [1, 0, 2]]  # (yaw, pitch, roll) -> pan, tilt, roll
-    head = DynamixelHead(PROFILE, None, vbus.port_path)
+    # A longer watchdog: on a loaded test machine a 100 ms stall of this process would trip
+    # it, and the servos would refuse goals until re-armed (tested separately).
+    head = DynamixelHead(profile_with(watchdog_ms=1000), None, vbus.port_path)
     head.start()
     sent = []
     try:
@@ -359,6 +361,28 @@ def test_killed_controller_leaves_servos_stopped_by_the_watchdog(vbus) -> None:
         if child.poll() is None:
             child.kill()
             child.wait(5)
+
+
+def test_a_host_stall_longer_than_the_watchdog_is_recovered(vbus) -> None:
+    child = subprocess.Popen([sys.executable, "-c", CHILD,
+                              str(REPO_ROOT / "config/robots/xl430_head.toml"), vbus.port_path],
+                             cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True)
+    try:
+        assert child.stdout.readline().strip() == "moving"
+        child.send_signal(signal.SIGSTOP)  # the whole controller stalls, reader included
+        assert vbus.wait_for(lambda: all(vbus.servo(i).watchdog_tripped for i in IDS), 1.0)
+        child.send_signal(signal.SIGCONT)
+        # Back alive: the driver re-arms the watchdogs and the head follows goals again.
+        assert vbus.wait_for(lambda: not any(vbus.servo(i).watchdog_tripped for i in IDS),
+                             timeout=3.0)
+        n = len(vbus.goal_log(1))
+        time.sleep(0.3)
+        assert len(vbus.goal_log(1)) >= n + 20
+    finally:
+        child.kill()
+        _, err = child.communicate(timeout=5)
+    assert "bus watchdog tripped" in err and "re-arming" in err
 
 
 def test_next_start_clears_a_tripped_watchdog(vbus) -> None:
