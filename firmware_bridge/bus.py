@@ -369,8 +369,13 @@ class DynamixelBus:
                                      list(reg.encode(value)))
                 # A servo already at level 2 does answer: let that status packet arrive and
                 # drop it, or the next read would parse it as its own reply.
-                time.sleep(self.reply_timeout_ms(2 * STATUS_OVERHEAD + reg.size) / 1000.0)
-                self.port.ser.reset_input_buffer()
+                port = self.port
+                deadline = time.monotonic() + self.reply_timeout_ms(
+                    2 * STATUS_OVERHEAD + reg.size) / 1000.0
+                while port.getBytesAvailable() < STATUS_OVERHEAD and \
+                        time.monotonic() < deadline:
+                    time.sleep(0.0002)
+                port.ser.reset_input_buffer()
             except PORT_ERRORS as exc:
                 raise CommunicationError(f"servo {dxl_id}: write {reg.name}: port error: "
                                          f"{exc}", dxl_id) from exc

@@ -339,7 +339,12 @@ class DynamixelHead:
         for j in self.joints:
             reg = j.reg(Reg.STATUS_RETURN_LEVEL)
             self.bus.write_unacknowledged(j.dxl_id, reg, STATUS_RETURN_ALL)
-            level = self.bus.read(j.dxl_id, reg)
+            # An acknowledgement that came late would be read as the answer (the SDK does not
+            # check the length): it holds no valid level, so read again.
+            for _ in range(self.profile.max_retries + 1):
+                level = self.bus.read(j.dxl_id, reg)
+                if level == STATUS_RETURN_ALL:
+                    break
             if level != STATUS_RETURN_ALL:
                 raise RuntimeFailure(f"servo {j.label}: status_return_level reads {level} "
                                      f"after writing {STATUS_RETURN_ALL}")
