@@ -374,3 +374,45 @@ def test_headsync_run_with_input_mic(pulse, model_config, tmp_path):
     # The played speech shows up in the recorded energy (the microphone heard it).
     assert np.nanmax(tel["energy"][run]) > -30.0
     assert "loop" in err and "latency p50" in err  # the status line
+
+
+def test_play_audio_lines_up_sound_and_motion(pulse, model_config, tmp_path):
+    """``headsync run --play-audio``: each click of the input is heard (recorded from the
+    sink's monitor) when the motion frame centred on it is written to the head."""
+    from controller.audio.mic import MicSource
+
+    n = 4 * SR
+    x = np.zeros(n, np.float32)
+    clicks = np.arange(SR // 2, n - SR // 2, SR // 4)  # on frame centres (multiples of 160)
+    for c in clicks:
+        x[c:c + 80] = 0.5 * np.sin(2 * np.pi * 1000 * np.arange(80) / SR)
+    wav = write_wav(tmp_path / "clicks.wav", x)
+    tel_path = tmp_path / "t.csv"
+    mic = MicSource(block_ms=10)
+    rec: list[AudioBlock] = []
+    thread = threading.Thread(target=lambda: rec.extend(mic.blocks()), daemon=True)
+    thread.start()
+    time.sleep(2.5)  # the recorder's start-up is over
+    cmd = [sys.executable, "-m", "controller.cli", "run", "--config", str(model_config),
+           "--mode", "low-latency", "--input", str(wav), "--play-audio", "--quiet",
+           "--telemetry", str(tel_path)]
+    proc = subprocess.run(cmd, cwd=REPO, env=pulse.env, capture_output=True, text=True,
+                          timeout=60)
+    time.sleep(0.3)
+    mic.close()
+    thread.join(2)
+    assert proc.returncode == 0, proc.stderr
+    tel = read_telemetry(tel_path)
+    run = tel["phase"] == "run"
+    written = dict(zip(tel["frame"][run].tolist(), tel["t"][run].tolist(), strict=True))
+    recorded = np.concatenate([b.samples for b in rec])
+    times = np.concatenate([b.t_capture + np.arange(b.n) / SR for b in rec])
+    loud = np.abs(recorded) > 0.1
+    onsets = np.nonzero(loud[1:] & ~loud[:-1])[0] + 1
+    heard = times[[o for i, o in enumerate(onsets) if i == 0 or o - onsets[i - 1] > 1000]]
+    assert len(heard) == len(clicks)
+    err_ms = np.array([(h - written[c // 160]) * 1e3 for h, c in zip(heard, clicks,
+                                                                      strict=True)
+                       if c // 160 in written])
+    assert len(err_ms) >= len(clicks) - 1
+    assert np.max(np.abs(err_ms)) <= 10.0, err_ms

@@ -161,6 +161,11 @@ class DelayedPlayer:
         lead = time_info.outputBufferDacTime - time_info.currentTime
         if not (time_info.outputBufferDacTime > 0 and 0.0 <= lead <= MAX_ADC_AGE_S):
             lead = self.output_latency_s or 0.0
+        elif self.output_latency_s:
+            # Never believe a DAC time further off than the stream's reported latency: through
+            # PulseAudio's ALSA plugin the DAC times run 30 ms ahead with 20 ms reported, and
+            # a loopback through a null sink hears the sound 10 ms before it was due.
+            lead = min(lead, self.output_latency_s)
         self._dac_leads[self._lead_count % len(self._dac_leads)] = lead
         self._lead_count += 1
         out = outdata[:, 0]
