@@ -317,6 +317,12 @@ class DynamixelBus:
         def call() -> int:
             data, result, error = self._ph.readTxRx(self.port, dxl_id, reg.address, reg.size)
             self._check(f"read {reg.name}", dxl_id, result, error)
+            if len(data) != reg.size:
+                # The SDK takes any status packet of this ID, e.g. a late acknowledgement.
+                self.stats.corrupt += 1
+                raise CommunicationError(f"servo {dxl_id}: read {reg.name}: status packet "
+                                         f"with {len(data)} data bytes, not {reg.size}",
+                                         dxl_id, self._sdk.COMM_RX_CORRUPT)
             return reg.decode(data)
 
         return self._retry(f"read {reg.name}", dxl_id, call)
@@ -479,7 +485,9 @@ class DynamixelBus:
                     time.sleep(0.0002)
                 for dxl_id in ids:
                     raw, result, error = self._ph.readRx(port, dxl_id, length)
-                    if result == sdk.COMM_SUCCESS:
+                    if result == sdk.COMM_SUCCESS and len(raw) != length:
+                        self.stats.corrupt += 1   # not the answer to this read
+                    elif result == sdk.COMM_SUCCESS:
                         got[dxl_id] = bytes(raw)
                         errs[dxl_id] = error
                         if error & ALERT_BIT:
