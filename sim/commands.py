@@ -100,6 +100,12 @@ def run(args: argparse.Namespace) -> int:
                       video=not args.no_video and not args.viewer, camera=args.camera,
                       progress=sys.stderr.isatty())
     print(format_table(result.metrics), end="")
+    video = result.metrics.get("video")
+    if video:
+        codecs = "H.264 + AAC" if source.suffix.lower() == ".wav" else "H.264"
+        print(f"video: {video['width']}x{video['height']} at {video['fps']} fps, "
+              f"{video['duration_s']:.2f} s, {codecs}, rendered with "
+              f"MUJOCO_GL={video['gl_backend']} at {video['render_fps']:.0f} frames/s")
     for kind, path in result.files.items():
         print(f"{kind:>12}: {path}")
     print(f"done in {time.perf_counter() - t0:.1f} s")

@@ -399,8 +399,11 @@ def playback(input_path: str | Path, config: PipelineConfig, profile: RobotProfi
         files["video"] = write_video(out / "sim.mp4", frames, (width * len(runs), height), fps,
                                      path if audio is not None else None)
         timings["video_s"] = time.perf_counter() - t2
+        import sim
+
         metrics["video"] = {"fps": fps, "frames": n_frames, "width": width * len(runs),
                             "height": height, "duration_s": n_frames / fps,
+                            "gl_backend": sim.GL_BACKEND,
                             "render_fps": n_frames * len(runs) / timings["video_s"]}
     files["metrics_json"], files["metrics_md"] = write_metrics(out, metrics)
     timings["total_s"] = time.perf_counter() - t0

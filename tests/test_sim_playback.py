@@ -150,3 +150,26 @@ def test_bad_input_names_the_file(tmp_path, capsys) -> None:
     bad.write_text("x")
     assert main(["sim", str(bad), "--out", str(tmp_path)]) == 2
     assert str(bad) in capsys.readouterr().err
+
+
+@pytest.mark.system
+def test_software_rendering_fallback_osmesa_writes_the_video(tmp_path) -> None:
+    # The fallback when EGL is missing: OSMesa, chosen before mujoco is imported.
+    import ctypes.util
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    if ctypes.util.find_library("OSMesa") is None:
+        pytest.skip("libOSMesa not installed (make setup installs libosmesa6)")
+    headsync = Path(sys.executable).with_name("headsync")
+    env = {**os.environ, "MUJOCO_GL": "osmesa"}
+    env.pop("PYOPENGL_PLATFORM", None)
+    proc = subprocess.run([str(headsync), "sim", str(RECORDED_MOTION), "--out", str(tmp_path),
+                           *SMALL, "--fps", "10"], env=env, capture_output=True, text=True,
+                          timeout=120, check=False)
+    assert proc.returncode == 0, proc.stderr
+    assert "MUJOCO_GL=osmesa" in proc.stdout
+    assert json.loads((tmp_path / "metrics.json").read_text())["video"]["gl_backend"] == "osmesa"
+    assert mp4_streams(tmp_path / "sim.mp4")["video"]["codec"] == "h264"
