@@ -16,8 +16,10 @@ Implements :class:`controller.driver.HeadDriver` on the unmodified ``dynamixel_s
 3. A background reader thread at ``profile.read_rate_hz``: one Sync Read of present current or
    load, velocity, position, input voltage and temperature; Hardware Error Status when a status
    packet carries the alert bit (and once a second regardless); hardware errors handled by the
-   profile's policy; bus silence longer than ``silence_timeout_ms`` -> safe state. The reader
-   shares the port through the bus lock and sleeps rather than spins while it waits.
+   profile's policy; bus silence longer than ``silence_timeout_ms`` -> safe state; a bus
+   watchdog tripped by a stall of this (live) process is re-armed (checked once a second).
+   The reader shares the port through the bus lock and sleeps rather than spins while it
+   waits.
 4. :meth:`DynamixelHead.stop`: a ramp to neutral (a no-op when the runtime already ramped
    out; skipped in the safe state), bus watchdog cleared, then torque off or hold
    (``profile.shutdown``), port closed.
