@@ -8,6 +8,7 @@ bus watchdog, and replies that take the time the wire takes. Plus ``headsync emu
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -188,3 +189,22 @@ def test_headsync_emulate_serves_a_link_until_sigterm(tmp_path) -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait(5)
+
+
+def test_fault_specs_delay_replies_schedule_and_name_bad_input(bus) -> None:
+    from controller.errors import InputError
+    from firmware_bridge.virtual_bus import apply_fault_spec
+
+    vb, port, ph = bus
+    apply_fault_spec(vb, "delay=0.004")
+    t0 = time.perf_counter()
+    assert ph.ping(port, 1)[1] == OK
+    assert time.perf_counter() - t0 >= 0.004
+    vb.clear_faults()
+    apply_fault_spec(vb, "silent=0.3@0.05")            # scheduled: still answering now
+    assert ph.ping(port, 1)[1] == OK
+    time.sleep(0.1)
+    assert ph.ping(port, 1)[1] == sdk.COMM_RX_TIMEOUT
+    for spec in ("drop=2", "hwerror=9:overload", "explode=1"):
+        with pytest.raises(InputError, match=re.escape(repr(spec))):
+            apply_fault_spec(vb, spec)
