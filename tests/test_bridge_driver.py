@@ -126,6 +126,19 @@ def test_hardware_error_at_start_stops_before_torque(vbus) -> None:
     assert torques(vbus) == [False, False, False]
 
 
+def test_hardware_error_at_start_with_reboot_policy_reboots_then_starts(vbus) -> None:
+    vbus.raise_hardware_error(2, HardwareError.OVERHEATING)
+    head = DynamixelHead(profile_with(hardware_error_policy="reboot"), None, vbus.port_path)
+    head.start()
+    try:
+        assert vbus.stats.instructions["REBOOT"] == 1
+        with vbus.locked():
+            assert vbus.servo(2).hardware_error == 0
+        assert torques(vbus) == [True, True, True]
+    finally:
+        head.stop()
+
+
 def test_missing_servo_is_named(vbus) -> None:
     head = DynamixelHead(profile_with(roll__id=9), None, vbus.port_path)
     with pytest.raises(RuntimeFailure, match=r"roll \(ID 9\) did not answer.*found IDs 1, 2"):
