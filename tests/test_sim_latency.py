@@ -11,7 +11,7 @@ in-process MuJoCo head in paper and low-latency mode. From its telemetry:
   by THRESHOLD.
 
 The head's motion must start when the controller's accounting says, plus the servo's own
-tracking lag (measured on the same run), within 20 ms.
+tracking lag (measured on recorded motion, as in the tracking test), within 20 ms.
 """
 
 from __future__ import annotations
@@ -20,19 +20,39 @@ import numpy as np
 import pytest
 
 from controller.audio import open_input
+from controller.driver import JOINT_ORDER
 from controller.pipeline import build_pipeline
 from controller.runtime import Runtime
 from controller.status import StatusLine
 from controller.telemetry import read_telemetry
-from sim.analysis import tracking_lag_s
 from sim.backend import MujocoHead
-from tests.sim_helpers import shipped_models_config, speech_clip, speech_onsets, tuned_xl430
+from sim.playback import playback
+from tests.sim_helpers import (
+    RECORDED_MOTION,
+    shipped_models_config,
+    speech_clip,
+    speech_onsets,
+    tuned_xl430,
+)
 
 LEAD_SILENCE_S = 2.0
 THRESHOLD_RAD = np.radians(0.2)
 TOLERANCE_MS = 20.0
 # low-latency budget of DESIGN.md: MFCC 15 + regressor <= 50 + filter <= 60 + a few ms
 LOW_LATENCY_BUDGET_MS = 140.0
+
+
+def _servo_lag_s(profile, joint: str) -> float:
+    """The head's own tracking lag on this joint, measured on recorded motion (the tracking
+    test's): the delay between a target and the joint following it, bus tick included."""
+    import tempfile
+
+    from controller.config import load_config
+
+    with tempfile.TemporaryDirectory() as out:
+        result = playback(RECORDED_MOTION, load_config(), profile, filters=[None],
+                          video=False, out_dir=out, progress=False)
+    return result.metrics["heads"][0]["joints"][joint]["lag_ms"] / 1e3
 
 
 def _run(tmp_path, mode: str) -> dict:
@@ -68,7 +88,7 @@ def _run(tmp_path, mode: str) -> dict:
     i_m = int(np.argmax(moved_head & after))
     assert moved_cmd[i_c] and moved_head[i_m], "the head never moved after the onset"
     j = int(np.argmax(np.abs(sent[i_c] - sent[rest].mean(axis=0))))
-    servo_lag_s = tracking_lag_s(sent[:, j], read[:, j], 1 / dt) + dt
+    servo_lag_s = _servo_lag_s(profile, JOINT_ORDER[j])
     predicted = t_cap[i_c] + latency[i_c] / 1e3 + servo_lag_s
     return {"summary": summary, "runtime": runtime, "t0": t0, "measured": t_read[i_m],
             "predicted": predicted, "latency_ms": latency, "servo_lag_ms": servo_lag_s * 1e3,
