@@ -35,9 +35,28 @@ def _physics_rows() -> list[dict]:
         head.stop()
 
     t = median_seconds(drive, repeats=5)
-    return [{"group": "sim", "name": "physics, in-process head (2 ms steps, 100 Hz ticks)",
+    rows = [{"group": "sim", "name": "physics, in-process head (2 ms steps, 100 Hz ticks)",
              "value": seconds / t, "unit": "x real time", "target": ">= 50",
              "ok": seconds / t >= 50, "detail": f"median of 5 runs of {seconds:.0f} s"}]
+
+    from sim.servo_physics import MujocoServoPhysics
+
+    def bus_physics() -> None:
+        # what the virtual bus does on every goal write: set three goals, step to "now"
+        physics = MujocoServoPhysics(profile)
+        for i in range(3):
+            physics.set_torque(i, True)
+        for target in targets:
+            for i in range(3):
+                physics.set_goal(i, float(target[i]))
+            physics.step(0.01)
+
+    t_bus = median_seconds(bus_physics, repeats=5)
+    rows.append({"group": "sim", "name": "physics behind the virtual bus (MujocoServoPhysics)",
+                 "value": seconds / t_bus, "unit": "x real time", "target": ">= 50",
+                 "ok": seconds / t_bus >= 50,
+                 "detail": f"{1e6 * t_bus / len(targets):.0f} us per 10 ms step incl. 3 goals"})
+    return rows
 
 
 def _render_rows() -> list[dict]:
