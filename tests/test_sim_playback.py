@@ -173,3 +173,42 @@ def test_software_rendering_fallback_osmesa_writes_the_video(tmp_path) -> None:
     assert "MUJOCO_GL=osmesa" in proc.stdout
     assert json.loads((tmp_path / "metrics.json").read_text())["video"]["gl_backend"] == "osmesa"
     assert mp4_streams(tmp_path / "sim.mp4")["video"]["codec"] == "h264"
+
+
+def test_progress_bar_while_rendering_on_a_terminal(tmp_path) -> None:
+    # headsync sim on a terminal (a pty with a window size, as a real one has) shows a
+    # progress bar of the frames while it renders
+    import fcntl
+    import os
+    import pty
+    import struct
+    import sys
+    import termios
+    from pathlib import Path
+
+    from controller.motion_io import read_motion_csv, write_motion_csv
+
+    csv = tmp_path / "short.csv"
+    write_motion_csv(csv, read_motion_csv(RECORDED_MOTION)[:300])
+    headsync = str(Path(sys.executable).with_name("headsync"))
+    pid, fd = pty.fork()
+    if pid == 0:  # child: becomes headsync
+        os.execv(headsync, [headsync, "sim", str(csv), "--out", str(tmp_path), *SMALL])
+    fcntl.ioctl(fd, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 120, 0, 0))
+    chunks = []
+    while True:
+        try:
+            data = os.read(fd, 4096)
+        except OSError:  # EIO: the child closed the terminal
+            break
+        if not data:
+            break
+        chunks.append(data)
+    _, status = os.waitpid(pid, 0)
+    os.close(fd)
+    text = b"".join(chunks).decode(errors="replace").replace("\r", "\n")
+    assert os.waitstatus_to_exitcode(status) == 0, text[-2000:]
+    bars = [line for line in text.splitlines() if line.startswith("rendering:")]
+    # 3 s at 50 fps: the bar counts up to the 150 frames (it is cleared when done)
+    counts = [int(b.split("|")[2].split("/")[0]) for b in bars if "/150" in b]
+    assert len(counts) >= 2 and counts == sorted(counts) and counts[-1] > 75, text[-2000:]
