@@ -53,6 +53,8 @@ class HeadRun:
         speaking: (n,) voice-activity flags of the frames, or None (motion input).
         lookahead_ms: the pipeline's algorithmic look-ahead, or None (motion input).
         lookahead_breakdown: per-stage look-ahead in ms.
+        presentation_delay_ms: capture -> target write in a live run (look-ahead + one audio
+            block + the runtime's margin), or None (motion input).
         writes: targets written; rejected: targets the driver had to clamp or refuse.
     """
 
@@ -63,6 +65,7 @@ class HeadRun:
     speaking: np.ndarray | None = None
     lookahead_ms: float | None = None
     lookahead_breakdown: dict[str, float] = field(default_factory=dict)
+    presentation_delay_ms: float | None = None
     writes: int = 0
     rejected: int = 0
 
@@ -90,7 +93,11 @@ def targets_from_audio(audio: np.ndarray, config: PipelineConfig, profile: Robot
     frames = pipeline.run(audio)
     return {"targets": frames.targets, "filtered": frames.filtered, "raw": frames.raw,
             "speaking": frames.speaking, "lookahead_ms": pipeline.lookahead_ms,
-            "lookahead_breakdown": pipeline.lookahead_breakdown()}
+            "lookahead_breakdown": pipeline.lookahead_breakdown(),
+            # what a live run adds (controller.runtime.Runtime.delay_s): one audio block of
+            # capture and the scheduling margin
+            "presentation_delay_ms": pipeline.lookahead_ms + config.audio.block_ms
+            + config.runtime.latency_margin_ms}
 
 
 def targets_from_motion(motion: np.ndarray, config: PipelineConfig, profile: RobotProfile,
@@ -139,6 +146,7 @@ def run_head(label: str, source: dict, profile: RobotProfile, config: PipelineCo
                    positions=positions, filtered=np.asarray(source["filtered"], dtype=float),
                    speaking=source["speaking"], lookahead_ms=source["lookahead_ms"],
                    lookahead_breakdown=dict(source["lookahead_breakdown"]),
+                   presentation_delay_ms=source.get("presentation_delay_ms"),
                    writes=writes, rejected=rejected)
 
 
@@ -180,7 +188,12 @@ def head_metrics(run: HeadRun, profile: RobotProfile, fs: float = FRAME_RATE_HZ)
     if run.lookahead_ms is not None:
         latency["pipeline_lookahead_ms"] = float(run.lookahead_ms)
         latency["stages_ms"] = run.lookahead_breakdown
-        latency["speech_to_motion_ms"] = float(run.lookahead_ms) + lag_ms
+        delay = run.presentation_delay_ms if run.presentation_delay_ms is not None \
+            else float(run.lookahead_ms)
+        latency["presentation_delay_ms"] = float(delay)
+        # live microphone: the target is written one presentation delay after the audio was
+        # captured, and the head follows it one servo lag later (tests/test_sim_latency.py)
+        latency["speech_to_motion_ms"] = float(delay) + lag_ms
     out = {"label": run.label, "frames": len(run.targets),
            "duration_s": len(run.targets) / fs,
            "sparc_angular_speed": windowed_sparc(head_speed, fs),
@@ -211,7 +224,8 @@ def format_table(metrics: dict) -> str:
                 f"bus delay")
         if "pipeline_lookahead_ms" in lat:
             stages = ", ".join(f"{k} {v:.0f}" for k, v in lat["stages_ms"].items())
-            text += (f"; pipeline look-ahead {lat['pipeline_lookahead_ms']:.0f} ms ({stages}); "
+            text += (f"; pipeline look-ahead {lat['pipeline_lookahead_ms']:.0f} ms ({stages}), "
+                     f"written {lat['presentation_delay_ms']:.0f} ms after capture; "
                      f"speech to motion {lat['speech_to_motion_ms']:.0f} ms")
         if head["driver"]["rejected_targets"]:
             text += f"; {head['driver']['rejected_targets']} targets clamped by the driver"
