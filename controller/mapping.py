@@ -187,6 +187,13 @@ class HeadMapper:
         for j in range(3):
             y, v, xp = self._y[j], self._v[j], self._x_prev[j]
             vmax, lo, hi = float(self.v_max[j]), float(self.lo[j]), float(self.hi[j])
+            if self._passes(x[:, j], y, v, xp, vmax, lo, hi, a_dt, half_inv_a):
+                # The common case, vectorised: every frame within every limit, so the loop
+                # below would pass each target through unchanged (same floats, same state).
+                out[:, j] = x[:, j]
+                self._y[j], self._x_prev[j] = float(x[-1, j]), float(x[-1, j])
+                self._v[j] = float((x[-1, j] - (x[-2, j] if len(x) > 1 else y)) / dt)
+                continue
             res = []
             for xt in x[:, j].tolist():
                 lag = xp - y
@@ -224,6 +231,27 @@ class HeadMapper:
             out[:, j] = res
             self._y[j], self._v[j], self._x_prev[j] = y, v, xp
         return out
+
+    def _passes(self, xs: np.ndarray, y: float, v: float, xp: float, vmax: float, lo: float,
+                hi: float, a_dt: float, half_inv_a: float) -> bool:
+        """Would :meth:`_limit`'s loop pass every target of one joint through unchanged?"""
+        if xp != y:  # the output lags its target: the catch-up logic applies
+            return False
+        prev = np.empty_like(xs)
+        prev[0] = y
+        prev[1:] = xs[:-1]
+        v_cmd = (xs - prev) / self.dt
+        v_prev = np.empty_like(v_cmd)
+        v_prev[0] = v
+        v_prev[1:] = v_cmd[:-1]
+        if np.any(v_cmd > v_prev + a_dt) or np.any(v_cmd < v_prev - a_dt):
+            return False
+        if np.any(np.abs(v_cmd) > vmax):
+            return False
+        # The loop's cheap "near a joint limit" test must not fire on any frame.
+        up = (v_cmd > 0.0) & (hi - prev < v_cmd * (v_cmd * half_inv_a + self.dt))
+        down = (v_cmd < 0.0) & (prev - lo < -v_cmd * (-v_cmd * half_inv_a + self.dt))
+        return not (up.any() or down.any())
 
     # --- stage interface -------------------------------------------------------------------
 

@@ -42,6 +42,7 @@ import contextlib
 import json
 import logging
 import math
+import os
 import queue
 import signal
 import threading
@@ -269,6 +270,7 @@ class Runtime:
         self._status_ticks = 0
         self._status_t = 0.0
         self.summary: dict | None = None
+        self.realtime = False
 
     # --- public ---------------------------------------------------------------------------
 
@@ -289,6 +291,7 @@ class Runtime:
         old_handlers = self._install_signals()
         error: BaseException | None = None
         started = False
+        old_sched = None
         self._t_start = time.monotonic()
         try:
             try:
@@ -298,6 +301,10 @@ class Runtime:
             except Exception as exc:
                 raise RuntimeFailure(f"cannot start the head: {exc}") from exc
             started = True
+            # After driver.start(): threads the driver started (the Dynamixel read thread
+            # busy-waits on the bus) must not inherit a real-time policy; the audio feeder
+            # and the player, started later, do.
+            old_sched = _request_realtime(self.config.runtime.control_rate_hz)
             pose = np.asarray(state.position_rad, dtype=float).reshape(3)
             if not np.all(np.isfinite(pose)):
                 raise RuntimeFailure(f"the head reported a non-finite pose {pose.tolist()}")
@@ -317,6 +324,8 @@ class Runtime:
             if started:
                 self._shutdown(error)
             self._restore_signals(old_handlers)
+            _restore_scheduler(old_sched)
+            self.realtime = old_sched is not None
             self.status.close()
             self.summary = self._summary(error)
             if self._telemetry is not None:
@@ -609,6 +618,7 @@ class Runtime:
             "bus_ms": _stats(self.bus_ms),
             "bus_errors": stats.bus_errors,
             "driver": asdict(stats),
+            "realtime_priority": self.realtime,
             "audio_overflows": self.audio_overflows,
             "bad_samples": self.bad_samples,
             "duration_s": elapsed,
@@ -631,6 +641,40 @@ class _DriverError(RuntimeFailure):
 
 class AudioInputError(RuntimeFailure):
     """The audio source failed mid-run (device gone, read error)."""
+
+
+# SCHED_FIFO priority of the control loop: above every normal process, below the kernel's own
+# real-time threads (50) and audio servers (typically 20 or more).
+REALTIME_PRIORITY = 10
+
+
+def _request_realtime(rate_hz: float) -> tuple[int, int] | None:
+    """Put the calling thread on SCHED_FIFO when the OS allows it; return what to restore.
+
+    On this 2-core machine with a training job in the background, plain sleeps wake up to
+    13 ms late (loop jitter p99 2.8-4.2 ms at nice 10); a real-time policy is the standard
+    cure. The loop sleeps most of each 10 ms tick, so it cannot starve the machine. Without
+    the permission (no root, no CAP_SYS_NICE, no rtprio limit) the run continues as before.
+    """
+    if not hasattr(os, "sched_setscheduler"):
+        return None
+    try:
+        old = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(REALTIME_PRIORITY))
+    except (OSError, AttributeError) as exc:
+        log.debug("no real-time scheduling for the %g Hz loop: %s", rate_hz, exc)
+        return None
+    log.debug("control loop on SCHED_FIFO priority %d", REALTIME_PRIORITY)
+    return old
+
+
+def _restore_scheduler(old: tuple[int, int] | None) -> None:
+    if old is None:
+        return
+    try:
+        os.sched_setscheduler(0, old[0], os.sched_param(old[1]))
+    except OSError:
+        log.debug("could not restore the scheduling policy", exc_info=True)
 
 
 def _close_quietly(obj: Any) -> None:

@@ -231,3 +231,19 @@ def test_default_config_and_profiles_build_a_mapper():
         mapper = HeadMapper(cfg.mapping, prof, cfg.runtime.control_rate_hz)
         out = mapper.push(np.zeros((10, 3)))
         np.testing.assert_allclose(out, np.tile(mapper.neutral_pose, (10, 1)))
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), scale=st.sampled_from([0.01, 0.3, 3.0]),
+       sizes=st.lists(st.integers(1, 60), min_size=1, max_size=12))
+def test_vectorised_fast_path_equals_the_per_frame_limiter(seed, scale, sizes):
+    rng = np.random.default_rng(seed)
+    n = sum(sizes) + 5
+    motion = np.cumsum(rng.normal(0, scale * 0.01, (n, 3)), axis=0)  # from gentle to wild
+    fast = HeadMapper(mapping(), profile())
+    slow = HeadMapper(mapping(), profile())
+    slow._passes = lambda *args: False  # always the per-frame loop
+    got = np.concatenate([fast.push(c) for c in split_chunks(motion, sizes)])
+    want = np.concatenate([slow.push(c) for c in split_chunks(motion, sizes)])
+    assert np.array_equal(got, want)
+    assert fast._y == slow._y and fast._v == slow._v and fast._x_prev == slow._x_prev
