@@ -359,9 +359,13 @@ class RegressorStage:
             return np.empty((0, MOTION_DIM))
         # In a C-contiguous (k, n_mfcc) buffer the context of frame i is the flat run
         # buf[i : i + width], so one strided view stacks all contexts without a Python loop.
-        flat = np.ascontiguousarray(buf[: count + self.width - 1]).reshape(-1)
-        stacked = sliding_window_view(flat, self.width * self.n_mfcc)[:: self.n_mfcc]
-        y = self.model.run(np.ascontiguousarray(stacked))
+        if count == 1:  # the real-time case: one frame per 10 ms block, no strided view
+            stacked = np.ascontiguousarray(buf[: self.width]).reshape(1, -1)
+        else:
+            flat = np.ascontiguousarray(buf[: count + self.width - 1]).reshape(-1)
+            stacked = np.ascontiguousarray(
+                sliding_window_view(flat, self.width * self.n_mfcc)[:: self.n_mfcc])
+        y = self.model.run(stacked)
         return y.astype(np.float64) * self._out_std + self._out_mean
 
     def push(self, chunk: np.ndarray) -> np.ndarray:
