@@ -302,3 +302,20 @@ def test_a_missing_serial_adapter_is_a_runtime_failure_naming_the_port(models, t
     _, err = p.communicate(timeout=60)
     assert p.returncode == 1, err
     assert "ttyNOPE" in err.strip().splitlines()[-1]
+
+
+def test_profile_with_shutdown_hold_keeps_torque_at_neutral(models, tmp_path):
+    src = REPO / "config" / "robots" / "xl430_head.toml"
+    text = src.read_text()
+    assert 'shutdown = "torque_off"' in text
+    profile = tmp_path / "hold.toml"
+    profile.write_text(text.replace('shutdown = "torque_off"', 'shutdown = "hold"'))
+    wav = wav_file(tmp_path / "speech.wav", 0.5)
+    rec = tmp_path / "rec.csv"
+    p = headsync("run", "--config", str(models), "--profile", str(profile), "--mode",
+                 "low-latency", "--port", str(rec), "--input", str(wav), "--quiet")
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 0, err
+    r = read_dry_run_record(rec)
+    assert r.events[-1] == "hold"
+    np.testing.assert_allclose(r.positions()[-1], neutral_pose(models), atol=1e-6)
