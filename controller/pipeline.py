@@ -167,6 +167,13 @@ class Pipeline:
         # Per-frame values waiting for the filter to release their frame, from _next_frame on.
         self._energy = np.zeros(0, np.float32)
         self._raw = np.zeros((0, 3))
+        # Audio held back from the MFCC until the filter needs its frames (see push).
+        self._audio_wait: list[np.ndarray] = []
+        self._audio_waiting = 0
+        # MFCC rows held back from the regressor until the filter needs them (see _regress).
+        self._mfcc_wait: list[np.ndarray] = []
+        self._mfcc_waiting = 0
+        self._mfcc_pushed = 0
 
     # --- look-ahead ------------------------------------------------------------------------
 
@@ -201,16 +208,47 @@ class Pipeline:
             x = np.where(finite, x, np.float32(0.0))
         return x
 
+    def _regress(self, mfcc_rows: np.ndarray, final: bool) -> np.ndarray:
+        """Push MFCC rows to the regressor, batched up to what the filter needs next.
+
+        A filter that says how many input frames it needs before it can release more output
+        (the autoencoder: the end of its next window) gets the regressor's frames in one
+        onnxruntime call per window instead of one per 10 ms block: the same frames at the
+        same time, at a fraction of the per-call cost (4 calls per second instead of 100 in
+        paper mode).
+        """
+        need_fn = getattr(self.filter, "input_frames_needed", None)
+        if need_fn is None:
+            return self.regressor.push(mfcc_rows)
+        if len(mfcc_rows):
+            self._mfcc_wait.append(mfcc_rows)
+            self._mfcc_waiting += len(mfcc_rows)
+        reachable = self._mfcc_pushed + self._mfcc_waiting - self.regressor.latency_frames
+        if not final and reachable < need_fn():
+            return np.empty((0, 3))
+        rows = (np.concatenate(self._mfcc_wait) if len(self._mfcc_wait) > 1 else
+                self._mfcc_wait[0]) if self._mfcc_wait else mfcc_rows[:0]
+        self._mfcc_wait, self._mfcc_waiting = [], 0
+        self._mfcc_pushed += len(rows)
+        return self.regressor.push(rows)
+
     def _motion(self, mfcc_rows: np.ndarray, energy: np.ndarray, final: bool,
                 t0: float) -> Frames:
         """Run MFCC rows through regressor, filter and mapper; assemble the frames."""
-        self._energy = np.concatenate([self._energy, energy])
-        raw = self.regressor.push(mfcc_rows)
+        if len(energy):
+            self._energy = np.concatenate([self._energy, energy])
+        raw = self._regress(mfcc_rows, final)
         if final:
             tail = self.regressor.flush()
             raw = np.concatenate([raw, tail]) if len(tail) else raw
         if self.timing:
             t0 = self._tick("regressor", t0)
+        if not len(raw) and not final:
+            # Most 10 ms blocks of a live run end here (the regressor's work is batched per
+            # filter window): nothing new for the filter or the mapper.
+            if self.timing:
+                self._tick("filter", t0)
+            return Frames.empty()
         self._raw = np.concatenate([self._raw, raw])
         filtered = self.filter.push(raw)
         if final:
@@ -243,17 +281,44 @@ class Pipeline:
         t0 = time.thread_time() if self.timing else 0.0
         x = self._samples(samples)
         self._clock.add(len(x), t_capture)
+        need_fn = getattr(self.filter, "input_frames_needed", None)
+        if need_fn is not None:
+            # Batch the MFCC too (see _regress): hold the samples until the regressor frames
+            # the filter needs next can be computed, i.e. MFCC frames 0 .. need + future - 1.
+            if len(x):
+                self._audio_wait.append(x)
+                self._audio_waiting += len(x)
+            count = need_fn() + self.regressor.latency_frames
+            needed = (count - 1) * self.mfcc.hop_samples + self.mfcc.lookahead_samples
+            if self.mfcc.samples_pushed + self._audio_waiting < needed:
+                if self.timing:
+                    self._tick("mfcc", t0)
+                return Frames.empty()
+            x = self._take_audio()
         rows = self.mfcc.push(x)
         energy = self.mfcc.last_log_energy
         if self.timing:
             t0 = self._tick("mfcc", t0)
         return self._motion(rows, energy, False, t0)
 
+    def _take_audio(self) -> np.ndarray:
+        """The samples held back by :meth:`push`, joined (and forgotten)."""
+        parts = self._audio_wait
+        self._audio_wait, self._audio_waiting = [], 0
+        if not parts:
+            return np.zeros(0, np.float32)
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
     def flush(self) -> Frames:
         """End of the stream: zero pad the audio, release the remaining frames, reset."""
         t0 = time.thread_time() if self.timing else 0.0
+        head = self.mfcc.push(self._take_audio())
+        head_energy = self.mfcc.last_log_energy
         rows = self.mfcc.flush()
         energy = self.mfcc.last_log_energy
+        if len(head):
+            rows = np.concatenate([head, rows])
+            energy = np.concatenate([head_energy, energy])
         if self.timing:
             t0 = self._tick("mfcc", t0)
         out = self._motion(rows, energy, True, t0)

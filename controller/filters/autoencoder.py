@@ -152,6 +152,12 @@ class AutoencoderFilter:
             self._buf_start += drop
         return out
 
+    def input_frames_needed(self) -> int:
+        """Input frames (counted from the stream start) that must have arrived before
+        :meth:`push` can release anything more: the end of the next window. Rows pushed
+        earlier are only buffered, so an upstream stage may batch its work up to here."""
+        return self._next_k * self.hop + self.window
+
     def push(self, chunk: np.ndarray) -> np.ndarray:
         """Consume motion rows (n, 3); return the filtered rows now final."""
         z = self._normalise(chunk)
