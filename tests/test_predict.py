@@ -123,6 +123,23 @@ def test_realtime_sized_blocks_give_the_same_motion_as_predict(setup):
     np.testing.assert_allclose(streamed, predict_wav(setup["wav"], cfg), atol=1e-6)
 
 
+def test_live_blocks_call_the_regressor_once_per_post_filter_window(setup):
+    """With the autoencoder, MFCC and regressor work waits for the filter's next window:
+    one onnxruntime call per window (hop 5 frames here) instead of one per 10 ms block."""
+    cfg = setup["cfg"]
+    audio = read_wav(setup["wav"])
+    pipeline = build_pipeline(cfg)
+    calls = []
+    run = pipeline.regressor.model.run
+    pipeline.regressor.model.run = lambda x: calls.append(len(x)) or run(x)
+    blocks = range(0, len(audio), 160)
+    for i in blocks:
+        pipeline.push(audio[i:i + 160], t_capture=i / SR)
+    hop = pipeline.filter.hop
+    assert len(calls) <= len(blocks) / hop + 2
+    assert np.median(calls) == hop
+
+
 def test_frames_carry_aligned_values_and_capture_times(setup):
     cfg = setup["cfg"]
     audio = read_wav(setup["wav"])
