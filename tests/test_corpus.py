@@ -184,3 +184,14 @@ def test_corpus_stats_cli_prints_the_comparison_table(stats_corpus, capsys):
     out = capsys.readouterr().out
     assert "| angle std (deg) | pitch |" in out
     assert "angle power above 5 Hz" in out
+
+
+def test_stats_default_to_the_reference_shipped_in_the_repository(stats_corpus, capsys):
+    from models.corpus.calibrate import REFERENCE_PATH
+
+    assert REFERENCE_PATH.resolve() == REFERENCE.resolve()  # works on a fresh clone
+    code = cli_main(["corpus", "stats", str(stats_corpus), "--json"])
+    assert code == 0
+    result = json.loads(capsys.readouterr().out)
+    assert Path(result["reference"]).resolve() == REFERENCE.resolve()
+    assert result["files"] >= 3 and result["minutes"] >= 3.0

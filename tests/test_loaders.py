@@ -328,3 +328,22 @@ def test_corpus_with_nothing_usable_stops_with_a_message_listing_the_problems(tm
 def test_missing_corpus_folder_is_an_input_error(tmp_path):
     with pytest.raises(InputError, match="corpus folder not found"):
         load_corpus(tmp_path / "nope")
+
+
+@pytest.mark.parametrize("content, reason", [
+    ("not a bvh\n", "not a BVH file"),
+    ("", "not a BVH file"),
+    (BVH_HEADER + "Frames: 5\nFrame Time: 0.01\n" + "0 " * 15 + "\n", "ends early"),
+    (BVH_HEADER.split("MOTION")[0], "ends early"),
+], ids=["text", "empty", "fewer-frames-than-declared", "no-motion-section"])
+def test_broken_bvh_files_are_reported_quickly_instead_of_hanging(tmp_path, content, reason):
+    # bvhio on its own loops forever at the end of a truncated file
+    (tmp_path / "x.bvh").write_text(content)
+    with pytest.raises(InputError, match=rf"x\.bvh: .*{reason}"):
+        read_bvh_head(tmp_path / "x.bvh")
+
+
+def test_binary_garbage_named_bvh_is_unreadable_not_a_crash(tmp_path):
+    (tmp_path / "x.bvh").write_bytes(bytes(range(256)) * 4)
+    with pytest.raises(InputError, match=r"x\.bvh: .*(unreadable|not a BVH)"):
+        read_bvh_head(tmp_path / "x.bvh")

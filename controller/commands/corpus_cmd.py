@@ -30,7 +30,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     st.add_argument("--speakers", default=None,
                     help="comma-separated speakers to include (default all)")
     st.add_argument("--reference", default=None, help="reference statistics JSON "
-                    "(default /work/shared/reference/head_motion_stats.json)")
+                    "(default models/reference/head_motion_stats.json, shipped)")
     st.set_defaults(func=run_stats)
 
     sa = csub.add_parser("sample", help="write a short demo speech WAV (<= 18 s)")

@@ -1,7 +1,7 @@
 """Statistics of generated head motion against real head-motion statistics.
 
-The reference (``/work/shared/reference/head_motion_stats.json``, copied path in
-``REFERENCE_PATH``) was computed from real recordings with the methods described in its
+The reference (``models/reference/head_motion_stats.json``, path in ``REFERENCE_PATH``)
+was computed from real recordings with the methods described in its
 ``methods`` field; :func:`motion_stats` applies the same methods to our motion:
 
 - angle std per axis after removing each segment's mean,
@@ -36,7 +36,9 @@ from controller.rates import FRAME_RATE_HZ
 
 log = logging.getLogger(__name__)
 
-REFERENCE_PATH = Path("/work/shared/reference/head_motion_stats.json")
+# shipped inside the repository (a copy of the project's shared reference data), so the
+# comparison works on a fresh clone
+REFERENCE_PATH = Path(__file__).resolve().parents[1] / "reference" / "head_motion_stats.json"
 FS = float(FRAME_RATE_HZ)
 AXES = ("x", "y", "z")
 AXIS_NAMES = ("pitch", "yaw", "roll")

@@ -20,6 +20,7 @@ from __future__ import annotations
 import csv
 import json
 import logging
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -154,6 +155,46 @@ def _joint_chain(root) -> list:
     raise InputError(f"no head or neck joint (joints: {names})")
 
 
+# bvhio's line reader loops forever at the end of the file (readline() keeps returning ""),
+# so a truncated file, one with fewer frame lines than "Frames:" says, or any file that is not
+# BVH would hang training. It parses a copy that ends in this token instead: whatever part of
+# the parser reaches it raises a SyntaxError, which we report as a file that ends early.
+_BVH_END = "__headsync_end_of_file__"
+
+
+def _parse_bvh(path: Path, bvhio):
+    """``bvhio.readAsBvh`` on ``path``, with every failure (never a hang) an InputError."""
+    import os
+    import tempfile
+
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise InputError(f"{path}: file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: unreadable BVH ({exc})") from None
+    first = text.split(None, 1)[0] if text.strip() else ""
+    if first != "HIERARCHY":
+        raise InputError(f"{path}: not a BVH file (it must start with HIERARCHY, "
+                         f"starts with {first[:20]!r})")
+    fd, tmp = tempfile.mkstemp(suffix=".bvh", prefix="headsync-")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text + f"\n{_BVH_END}\n")
+        return bvhio.readAsBvh(tmp)
+    except (SyntaxError, ValueError, IndexError, TypeError, AttributeError) as exc:
+        info = exc.args[1] if len(exc.args) > 1 and isinstance(exc.args[1], tuple) else None
+        if info and len(info) > 3 and str(info[3]).strip() == _BVH_END:
+            raise InputError(f"{path}: unreadable BVH (the file ends early: truncated, or "
+                             "fewer frame lines than 'Frames:' says)") from None
+        msg = exc.args[0] if isinstance(exc, SyntaxError) and exc.args else exc
+        line = f" (line {info[1]})" if info and len(info) > 1 else ""
+        raise InputError(f"{path}: unreadable BVH ({type(exc).__name__}: {msg}{line})"
+                         ) from None
+    finally:
+        os.unlink(tmp)
+
+
 def read_bvh_head(path: str | Path) -> np.ndarray:
     """Head rotation from a BVH file as (n, 3) rotation vectors at 100 Hz.
 
@@ -170,12 +211,7 @@ def read_bvh_head(path: str | Path) -> np.ndarray:
     from controller.motion_io import resample_to_frame_rate
 
     path = Path(path)
-    try:
-        container = bvhio.readAsBvh(str(path))
-    except FileNotFoundError:
-        raise InputError(f"{path}: file not found") from None
-    except (SyntaxError, ValueError, IndexError, OSError, TypeError) as exc:
-        raise InputError(f"{path}: unreadable BVH ({type(exc).__name__}: {exc})") from None
+    container = _parse_bvh(path, bvhio)
     try:
         chain = _joint_chain(container.Root)
     except InputError as exc:
@@ -382,7 +418,10 @@ def load_corpus(root: str | Path, progress: bool = False) -> RawCorpus:
         except InputError as exc:
             reason = str(exc)
             if reason.startswith(str(path)):  # readers name the file already
-                reason = reason[len(str(path)):].lstrip(": ")
+                reason = reason[len(str(path)):]
+                m = re.match(r":(\d+): ", reason)  # "FILE:LINE: why" -> "line LINE: why"
+                reason = f"line {m.group(1)}: {reason[m.end():]}" if m else \
+                    reason.lstrip(": ")
             problems.append(Problem(str(path), reason))
     for p in problems:
         log.warning("skipping %s", p)
