@@ -12,16 +12,15 @@ import numpy as np
 import pytest
 
 from controller.audio import open_input
-from controller.config import JOINTS
 from controller.driver import JOINT_ORDER
 from controller.mapping import joints_to_rotvec
 from controller.metrics import angular_speed
-from controller.pipeline import build_pipeline, read_wav
+from controller.pipeline import build_pipeline
 from controller.runtime import Runtime
 from controller.status import StatusLine
 from controller.telemetry import read_telemetry
 from sim.analysis import tracking_report
-from sim.playback import HeadRun, head_metrics, run_head, targets_from_audio, windowed_sparc
+from sim.playback import simulate, windowed_sparc
 from sim.servo_physics import MujocoServoPhysics
 from tests.sim_helpers import shipped_models_config, speech_clip, tuned_xl430
 
@@ -52,18 +51,22 @@ def hil(tmp_path_factory):
         summary = runtime.run()
         bus_errors = list(bus.errors)
     tel = read_telemetry(telemetry)
-    run = tel["phase"] == "run"
+    # The streaming ticks: a frame written ("run") or, when its frame came late and was
+    # skipped, the last target held ("hold"); from the first frame to the last.
+    tick_rows = np.flatnonzero(np.isin(tel["phase"], ("run", "hold")))
+    runs = np.flatnonzero(tel["phase"] == "run")
+    tick_rows = tick_rows[(tick_rows >= runs[0]) & (tick_rows <= runs[-1])]
+    ticks, t_write = tel["tick"][tick_rows], tel["t"][tick_rows]
+    # The runtime's ticks are on absolute 10 ms deadlines; the write times scatter around
+    # them by the scheduling jitter. Sample the head on the deadlines (a line fitted to the
+    # write times), not on the jittered times, or the jitter shows up as speed noise.
+    slope, intercept = np.polyfit(ticks, t_write, 1)
+    t_tick = intercept + slope * ticks
     t_rec, q_rec = physics.recording()
-    t_write, frames = tel["t"][run], tel["frame"][run]
-    head = np.column_stack([np.interp(t_write, t_rec, q_rec[:, j]) for j in range(3)])
-    # The head at every frame's tick, also for a frame the runtime dropped as late (a loaded
-    # machine): ticks are 10 ms apart, so a missing frame's tick time is interpolated.
-    all_frames = np.arange(frames[-1] + 1)
-    t_tick = np.interp(all_frames, frames, t_write)
-    head_all = np.column_stack([np.interp(t_tick, t_rec, q_rec[:, j]) for j in range(3)])
-    return {"summary": summary, "bus_errors": bus_errors, "frames": frames,
-            "sent": tel.triple("sent")[run], "head": head, "head_all": head_all,
-            "q_all": q_rec, "wav": wav, "config": config, "profile": profile}
+    head = np.column_stack([np.interp(t_tick, t_rec, q_rec[:, j]) for j in range(3)])
+    return {"summary": summary, "bus_errors": bus_errors, "frames": tel["frame"][runs],
+            "ticks": ticks, "tick_s": slope, "sent": tel.triple("sent")[tick_rows],
+            "head": head, "q_all": q_rec, "config": config, "profile": profile}
 
 
 def test_no_bus_errors_and_every_frame_written(hil) -> None:
@@ -73,6 +76,7 @@ def test_no_bus_errors_and_every_frame_written(hil) -> None:
     assert s["driver"]["hardware_errors"] == 0
     frames = hil["frames"]
     assert np.all(np.diff(frames) >= 1), "frames repeated or out of order"
+    assert frames[-1] >= SECONDS * 100 - 2
     # the runtime skips a frame that misses its tick; on a busy 2-core machine a few may
     assert len(frames) >= 0.99 * SECONDS * 100, f"{SECONDS * 100 - len(frames):.0f} dropped"
 
@@ -87,22 +91,17 @@ def test_tracking_over_the_bus_within_the_same_bounds(hil) -> None:
         assert 0.0 < report[name]["lag_ms"] <= LAG_MAX_MS, (name, report[name])
     q = hil["q_all"]
     assert np.all(q >= lower - LIMIT_TOL_RAD) and np.all(q <= upper + LIMIT_TOL_RAD)
-    assert len(JOINTS) == 3
 
 
 def test_sparc_over_the_bus_matches_the_in_process_head(hil) -> None:
+    # The targets the runtime wrote over the bus, tick by tick, into the in-process head:
+    # the same command stream, so any difference is the bus path's (pty, emulator, physics
+    # stepped at packet times) and not the scheduling of the frames.
     config, profile = hil["config"], hil["profile"]
-    source = targets_from_audio(read_wav(hil["wav"]), config, profile, None, None)
-    # the same frames, the same 5 s windows: frame f of the bus run is row f in-process
-    n = min(len(source["targets"]), len(hil["head_all"]))
-    assert n >= SECONDS * 100 - 2
-    sim_positions = hil["head_all"][:n]
-    inproc = head_metrics(run_head("in-process", {**source, "targets": source["targets"][:n],
-                                                  "filtered": source["filtered"][:n]},
-                                   profile, config), profile)
-    bus_run = HeadRun("bus", np.asarray(source["targets"][:n]), sim_positions,
-                      source["filtered"][:n])
-    over_bus = windowed_sparc(angular_speed(joints_to_rotvec(bus_run.positions), 100.0), 100.0)
-    local = inproc["sparc_angular_speed"]
+    assert hil["tick_s"] == pytest.approx(0.01, rel=0.01)
+    assert np.all(np.diff(hil["ticks"]) == 1)
+    positions, _, _ = simulate(hil["sent"], profile, config)
+    local = windowed_sparc(angular_speed(joints_to_rotvec(positions), 100.0), 100.0)
+    over_bus = windowed_sparc(angular_speed(joints_to_rotvec(hil["head"]), 100.0), 100.0)
     assert over_bus < 0 and local < 0
     assert abs(over_bus - local) <= SPARC_REL_TOL * abs(local), (over_bus, local)
