@@ -319,3 +319,21 @@ def test_profile_with_shutdown_hold_keeps_torque_at_neutral(models, tmp_path):
     r = read_dry_run_record(rec)
     assert r.events[-1] == "hold"
     np.testing.assert_allclose(r.positions()[-1], neutral_pose(models), atol=1e-6)
+
+
+@pytest.mark.parametrize("mode", ["paper", "low-latency"])
+def test_shipped_models_run_with_the_default_config(tmp_path, mode):
+    names = ("regressor", "postfilter") if mode == "paper" else (
+        "regressor_lowlatency", "postfilter_lowlatency")
+    missing = [n for n in names if not (REPO / "models" / f"{n}.onnx").exists()]
+    if missing:
+        pytest.skip(f"shipped model not trained yet: {', '.join(missing)}")
+    summary = tmp_path / "summary.json"
+    p = headsync("run", "--mode", mode, "--input", str(REPO / "sim/assets/sample_speech.wav"),
+                 "--duration", "3", "--quiet", "--summary-json", str(summary))
+    _, err = p.communicate(timeout=90)
+    assert p.returncode == 0, err
+    s = json.loads(summary.read_text())
+    assert s["frames"] > 150 and s["bus_errors"] == 0
+    limit = s["lookahead_ms"] + 20.0 if mode == "paper" else 120.0
+    assert s["latency_ms"]["p99"] <= limit
