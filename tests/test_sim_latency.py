@@ -1,17 +1,16 @@
 """Latency on the simulated head: speech onset after silence -> measurable head motion.
 
 The real control loop (controller.runtime.Runtime, real-time WAV source) drives the
-in-process MuJoCo head in paper and low-latency mode. From its telemetry:
+in-process MuJoCo head in paper and low-latency mode, with 2 s of silence before the speech.
+Measured, from its telemetry: the time from the speech onset (capture time of the onset's
+audio frame) to the first tick where the simulated head has left its rest pose by
+THRESHOLD.
 
-- speech onset T0: capture time of the audio frame where the speech starts after silence;
-- commanded motion: the first frame whose joint target leaves its rest pose by THRESHOLD;
-  the controller's own accounting says it is written ``latency_ms`` after its audio was
-  captured (capture + look-ahead + one block + margin);
-- measurable head motion: the first tick where the simulated joint angle leaves its rest pose
-  by THRESHOLD.
-
-The head's motion must start when the controller's accounting says, plus the servo's own
-tracking lag (measured on recorded motion, as in the tracking test), within 20 ms.
+Predicted, without real time: the same pipeline offline says at which frame the targets
+leave rest and the deterministic in-process head says at which frame it follows; the
+controller's own latency accounting (``Runtime.delay_s`` = look-ahead + one audio block +
+margin, what it reports as each frame's capture-to-write latency) says when that frame is
+written. Measured and predicted must agree within 20 ms.
 """
 
 from __future__ import annotations
@@ -20,15 +19,13 @@ import numpy as np
 import pytest
 
 from controller.audio import open_input
-from controller.driver import JOINT_ORDER
 from controller.pipeline import build_pipeline
 from controller.runtime import Runtime
 from controller.status import StatusLine
 from controller.telemetry import read_telemetry
 from sim.backend import MujocoHead
-from sim.playback import playback
+from sim.playback import simulate, targets_from_audio
 from tests.sim_helpers import (
-    RECORDED_MOTION,
     shipped_models_config,
     speech_clip,
     speech_onsets,
@@ -42,17 +39,12 @@ TOLERANCE_MS = 20.0
 LOW_LATENCY_BUDGET_MS = 140.0
 
 
-def _servo_lag_s(profile, joint: str) -> float:
-    """The head's own tracking lag on this joint, measured on recorded motion (the tracking
-    test's): the delay between a target and the joint following it, bus tick included."""
-    import tempfile
-
-    from controller.config import load_config
-
-    with tempfile.TemporaryDirectory() as out:
-        result = playback(RECORDED_MOTION, load_config(), profile, filters=[None],
-                          video=False, out_dir=out, progress=False)
-    return result.metrics["heads"][0]["joints"][joint]["lag_ms"] / 1e3
+def _first_departure(x: np.ndarray, rest: slice, after: int) -> int:
+    """First row from ``after`` on where ``x`` (n, 3) leaves its mean over ``rest``."""
+    moved = np.abs(x - x[rest].mean(axis=0)).max(axis=1) > THRESHOLD_RAD
+    moved[:after] = False
+    assert moved.any(), "no motion after the speech onset"
+    return int(np.argmax(moved))
 
 
 def _run(tmp_path, mode: str) -> dict:
@@ -60,9 +52,19 @@ def _run(tmp_path, mode: str) -> dict:
                              lead_silence_s=LEAD_SILENCE_S)
     onset_s = speech_onsets(audio)[0]
     assert abs(onset_s - LEAD_SILENCE_S) < 0.1
+    k_on = round(onset_s * 100)               # frame of the speech onset
+    rest, after = slice(k_on - 150, k_on - 80), k_on - 80  # settled, before any anticipation
     config = shipped_models_config({"mapping": {"idle": {"enabled": False}},
                                     "runtime": {"ramp_s": 0.2}})
     profile = tuned_xl430()
+    dt = 1.0 / config.runtime.control_rate_hz
+
+    # offline: which frame the targets leave rest at, and which tick the head follows at
+    offline = targets_from_audio(audio, config, profile, None, mode)["targets"]
+    positions, _, _ = simulate(offline, profile, config)   # row k: the head at tick k
+    k_cmd = _first_departure(offline, rest, after)
+    k_head = _first_departure(positions, rest, after)
+
     telemetry = tmp_path / f"{mode}.csv"
     runtime = Runtime(config, profile, MujocoHead(profile, config),
                       build_pipeline(config, mode, profile=profile),
@@ -72,27 +74,21 @@ def _run(tmp_path, mode: str) -> dict:
     tel = read_telemetry(telemetry)
     run = tel["phase"] == "run"
     t, frame, t_cap = tel["t"][run], tel["frame"][run], tel["t_capture"][run]
-    sent, read, latency = tel.triple("sent")[run], tel.triple("read")[run], tel["latency_ms"][run]
-    dt = 1.0 / config.runtime.control_rate_hz
+    read, latency = tel.triple("read")[run], tel["latency_ms"][run]
+    assert np.all(np.diff(frame) >= 1), "frames out of order"
+    t0 = float(np.interp(k_on, frame, t_cap))   # capture time of the onset (its audio frame)
     # The lockstep head runs a tick's physics when it is written: the state read back at
     # write time t is the head at t + dt.
-    t_read = t + dt
-    t0 = float(np.interp(round(onset_s * 100), frame, t_cap))
-    # rest pose: the head settled in the silence, before any anticipation of the speech
-    rest = (t_cap > t0 - 1.5) & (t_cap < t0 - 0.8)
-    assert rest.sum() > 50
-    moved_cmd = np.abs(sent - sent[rest].mean(axis=0)).max(axis=1) > THRESHOLD_RAD
-    moved_head = np.abs(read - read[rest].mean(axis=0)).max(axis=1) > THRESHOLD_RAD
-    after = t_cap > t0 - 0.8
-    i_c = int(np.argmax(moved_cmd & after))
-    i_m = int(np.argmax(moved_head & after))
-    assert moved_cmd[i_c] and moved_head[i_m], "the head never moved after the onset"
-    j = int(np.argmax(np.abs(sent[i_c] - sent[rest].mean(axis=0))))
-    servo_lag_s = _servo_lag_s(profile, JOINT_ORDER[j])
-    predicted = t_cap[i_c] + latency[i_c] / 1e3 + servo_lag_s
-    return {"summary": summary, "runtime": runtime, "t0": t0, "measured": t_read[i_m],
-            "predicted": predicted, "latency_ms": latency, "servo_lag_ms": servo_lag_s * 1e3,
-            "onset_to_motion_ms": (t_read[i_m] - t0) * 1e3}
+    i_m = _first_departure(read, rest, after)
+    measured = t[i_m] + dt
+    # frame k_head's tick comes (k_head - k_on) ticks after the onset frame's, which is
+    # written one presentation delay after the onset was captured
+    predicted = t0 + runtime.delay_s + (k_head - k_on) * dt
+    return {"summary": summary, "runtime": runtime, "latency_ms": latency,
+            "measured": measured, "predicted": predicted,
+            "onset_to_motion_ms": (measured - t0) * 1e3,
+            "model_reaction_ms": (k_cmd - k_on) * dt * 1e3,
+            "servo_ms": (k_head - k_cmd) * dt * 1e3}
 
 
 @pytest.mark.parametrize("mode", ["paper", "low-latency"])
@@ -101,12 +97,13 @@ def test_head_moves_when_the_latency_accounting_says(tmp_path, mode) -> None:
     runtime = r["runtime"]
     # the accounting itself: every frame written one presentation delay after its capture
     assert np.median(r["latency_ms"]) == pytest.approx(runtime.delay_s * 1e3, abs=TOLERANCE_MS)
-    assert 0.0 < r["servo_lag_ms"] < 60.0
+    assert 0.0 < r["servo_ms"] < 60.0
     error_ms = (r["measured"] - r["predicted"]) * 1e3
     assert abs(error_ms) <= TOLERANCE_MS, (
         f"{mode}: head moved {r['onset_to_motion_ms']:.0f} ms after the speech onset, "
-        f"{error_ms:+.0f} ms off the accounting (latency {np.median(r['latency_ms']):.0f} ms "
-        f"+ servo lag {r['servo_lag_ms']:.0f} ms)")
+        f"{error_ms:+.0f} ms off the accounting (presentation delay "
+        f"{runtime.delay_s * 1e3:.0f} ms, model reaction {r['model_reaction_ms']:+.0f} ms, "
+        f"servo {r['servo_ms']:.0f} ms)")
     if mode == "low-latency":
         assert runtime.lookahead_ms <= LOW_LATENCY_BUDGET_MS
         assert r["onset_to_motion_ms"] <= 400.0

@@ -3,7 +3,8 @@
 The regressor's output for the shipped test speech drives the simulated XL430 head once
 through the autoencoder post-filter and once unfiltered; SPARC of the head's angular speed
 (mean over 5 s windows, DESIGN.md: compare filters on equal segments) must be better (less
-negative) with the post-filter by at least SPARC_MARGIN.
+negative) with the post-filter by at least SPARC_MARGIN (0.5 in paper mode, 0.25 in
+low-latency mode).
 """
 
 from __future__ import annotations
@@ -16,11 +17,12 @@ from controller.pipeline import read_wav
 from sim.playback import head_metrics, run_head, targets_from_audio
 from tests.sim_helpers import SAMPLE_SPEECH, XL430_PROFILE, shipped_models_config
 
-# Margin in SPARC units (dimensionless arc length). Unfiltered regressor output on this head
-# scores about -5.5 to -6; the paper's post-filter removes the frame-to-frame jitter, which
-# is worth well over one unit; half a unit is far above the run-to-run spread (0: the
-# simulation is deterministic) and above what a 1-tick change of lag can do.
-SPARC_MARGIN = 0.5
+# Margins in SPARC units (dimensionless arc length), per mode. With the shipped models on the
+# shipped XL430 head the post-filter gains 1.19 in paper mode (-3.71 vs -4.90) and 0.53 in
+# low-latency mode (-4.52 vs -5.05), whose filter may look only 60 ms ahead and so smooths
+# less. The simulation is deterministic, so the margins guard against a filter that stops
+# smoothing (or a head that adds jerk), not against noise.
+SPARC_MARGIN = {"paper": 0.5, "low-latency": 0.25}
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +40,7 @@ def test_post_filter_makes_the_simulated_head_smoother(speech, mode) -> None:
         heads[name] = head_metrics(run_head(name, source, profile, config), profile)
     ae, none = heads["ae"]["sparc_angular_speed"], heads["none"]["sparc_angular_speed"]
     assert np.isfinite([ae, none]).all() and ae < 0 and none < 0
-    assert ae >= none + SPARC_MARGIN, f"{mode}: SPARC ae {ae:.3f} vs none {none:.3f}"
+    assert ae >= none + SPARC_MARGIN[mode], f"{mode}: SPARC ae {ae:.3f} vs none {none:.3f}"
     # the same regressor output, so the filter does not just flatten the head: it still moves
     moved = [heads["ae"]["joints"][j]["max_error_deg"] for j in ("pan", "tilt", "roll")]
     assert heads["ae"]["frames"] == heads["none"]["frames"]
