@@ -30,16 +30,6 @@ def tuned_xl430(p_gain: int = TUNED_P_GAIN):
 def shipped_models_config(overrides: dict | None = None):
     """The default config when the shipped models exist, else a skip naming the missing file
     (a failure under HEADSYNC_NO_SKIP=1)."""
-    import os
-
-    dev = os.environ.get("HEADSYNC_DEV_MODELS")  # TEMPORARY, removed before the final commit
-    if dev:
-        over = {"models": {"paper": {"regressor": f"{dev}/regressor.onnx",
-                                     "postfilter": f"{dev}/postfilter.onnx"},
-                           "low_latency": {"regressor": f"{dev}/regressor_lowlatency.onnx",
-                                           "postfilter": f"{dev}/postfilter_lowlatency.onnx"}}}
-        from controller.settings import merge
-        overrides = merge(over, overrides or {})
     config = load_config(overrides=overrides)
     for pair in (config.models.paper, config.models.low_latency):
         for rel in (pair.regressor, pair.postfilter):
