@@ -61,11 +61,15 @@ def hil(tmp_path_factory):
     # them by the scheduling jitter. Sample the head on the deadlines (a line fitted to the
     # write times), not on the jittered times, or the jitter shows up as speed noise.
     slope, intercept = np.polyfit(ticks, t_write, 1)
-    t_tick = intercept + slope * ticks
+    # A tick the runtime missed altogether (an overrun) wrote nothing: the servos kept the
+    # previous goal, so the command stream holds it there.
+    all_ticks = np.arange(ticks[0], ticks[-1] + 1)
+    sent = tel.triple("sent")[tick_rows][np.searchsorted(ticks, all_ticks, side="right") - 1]
+    t_tick = intercept + slope * all_ticks
     t_rec, q_rec = physics.recording()
     head = np.column_stack([np.interp(t_tick, t_rec, q_rec[:, j]) for j in range(3)])
     return {"summary": summary, "bus_errors": bus_errors, "frames": tel["frame"][runs],
-            "ticks": ticks, "tick_s": slope, "sent": tel.triple("sent")[tick_rows],
+            "missed_ticks": len(all_ticks) - len(ticks), "tick_s": slope, "sent": sent,
             "head": head, "q_all": q_rec, "config": config, "profile": profile}
 
 
@@ -99,7 +103,7 @@ def test_sparc_over_the_bus_matches_the_in_process_head(hil) -> None:
     # stepped at packet times) and not the scheduling of the frames.
     config, profile = hil["config"], hil["profile"]
     assert hil["tick_s"] == pytest.approx(0.01, rel=0.01)
-    assert np.all(np.diff(hil["ticks"]) == 1)
+    assert hil["missed_ticks"] <= 0.01 * len(hil["sent"])
     positions, _, _ = simulate(hil["sent"], profile, config)
     local = windowed_sparc(angular_speed(joints_to_rotvec(positions), 100.0), 100.0)
     over_bus = windowed_sparc(angular_speed(joints_to_rotvec(hil["head"]), 100.0), 100.0)
