@@ -33,10 +33,10 @@ class MujocoServoPhysics:
     Args:
         profile: robot profile; servo index i is joint ``JOINTS[i]`` (pan, tilt, roll).
         initial: initial shaft angles; default = the profile's neutral pose.
-        record: keep the joint angles after every :meth:`step` with their wall-clock time
-            (``time.monotonic``: the bus advances physics to "now" on every packet, so at
-            least at the 100 Hz of the goal writes), for measuring what the head did during
-            a hardware-in-the-loop run (:meth:`recording`).
+        record: keep the joint angles of every 2 ms physics step with its time on the
+            ``time.monotonic`` clock (the bus advances physics to "now" on every packet, so
+            simulated time runs with the wall clock from the first step on), for measuring
+            what the head did during a hardware-in-the-loop run (:meth:`recording`).
     """
 
     def __init__(self, profile: RobotProfile, initial: list[float] | None = None, *,
@@ -72,6 +72,7 @@ class MujocoServoPhysics:
         self._record = bool(record)
         self._rec_t: list[float] = []
         self._rec_q: list[np.ndarray] = []
+        self._rec_offset: float | None = None
         for i in range(n):
             self._apply_torque(i)
 
@@ -109,22 +110,32 @@ class MujocoServoPhysics:
         self._carry -= n * self._h
         if n == 0:
             return
-        if np.all(self._prof_v <= 0.0):
+        now = time.monotonic()
+        if np.all(self._prof_v <= 0.0) and not self._record:
             # No Profile Velocity: the set-point is the goal, so all n steps run in one call
             # (this runs inside the bus thread, between a packet and its reply).
             self._setpoint[:] = self._goal
             self._sp_vel[:] = 0.0
             self.data.ctrl[self._act] = self._setpoint
             mujoco.mj_step(self.model, self.data, nstep=n)
-        else:
-            for _ in range(n):
-                self._advance_setpoints()
-                self.data.ctrl[self._act] = self._setpoint
-                mujoco.mj_step(self.model, self.data)
-        if self._record:
-            # the bus steps physics up to "now", less the remainder carried to the next call
-            self._rec_t.append(time.monotonic() - self._carry)
-            self._rec_q.append(self.data.qpos[self._qadr].copy())
+            self._check()
+            return
+        if self._record and self._rec_offset is None:
+            # The bus steps physics by the wall time elapsed since its last step, so wall
+            # time = simulated time + a constant: "now", less the remainder carried to the
+            # next call, is where these n steps end.
+            self._rec_offset = now - self._carry - (float(self.data.time) + n * self._h)
+        for _ in range(n):
+            self._advance_setpoints()
+            self.data.ctrl[self._act] = self._setpoint
+            mujoco.mj_step(self.model, self.data)
+            if self._record:
+                # every step, so the recording is the motion, not a line between packets
+                self._rec_t.append(float(self.data.time) + self._rec_offset)
+                self._rec_q.append(self.data.qpos[self._qadr].copy())
+        self._check()
+
+    def _check(self) -> None:
         if not np.all(np.isfinite(self.data.qpos)):
             raise RuntimeError(f"MuJoCo head diverged at t = {self.data.time:.3f} s")
 
@@ -145,8 +156,8 @@ class MujocoServoPhysics:
         return float(self.data.time)
 
     def recording(self) -> tuple[np.ndarray, np.ndarray]:
-        """(times (n,) in ``time.monotonic`` seconds, joint angles (n, 3)) after every
-        :meth:`step` so far; empty unless constructed with ``record=True``."""
+        """(times (n,) in ``time.monotonic`` seconds, joint angles (n, 3)) of every physics
+        step so far; empty unless constructed with ``record=True``."""
         q = np.array(self._rec_q).reshape(-1, len(self._qadr))
         return np.array(self._rec_t), q
 

@@ -143,8 +143,8 @@ def test_bus_physics_profile_velocity_limits_the_speed() -> None:
     physics.set_goal(0, 0.5)
     for _ in range(30):
         physics.step(0.01)
-    t, q = physics.recording()                 # one sample per step() call, wall clock
-    assert len(t) == 30 and np.all(np.diff(t) > 0)
-    speed = np.abs(np.diff(q[:, 0])) / 0.01    # simulated seconds per call: 10 ms
+    t, q = physics.recording()                 # every 2 ms physics step, wall clock
+    assert len(t) == 150 and np.all(np.diff(t) > 0)
+    speed = np.abs(np.diff(q[:, 0])) / 0.002
     assert speed.max() < 1.15                  # follows the 1 rad/s profile, not the step
     assert 0.2 < q[-1, 0] < 0.3                # 0.3 s along the profile, less the servo lag

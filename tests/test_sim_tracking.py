@@ -71,7 +71,7 @@ def test_a_stiffer_position_loop_follows_with_less_lag() -> None:
     slow = playback(RECORDED_MOTION, load_config(), tuned_xl430(800), filters=[None],
                     video=False, out_dir=_tmp("p800"), progress=False).metrics["heads"][0]
     fast = playback(RECORDED_MOTION, load_config(), tuned_xl430(), filters=[None],
-                    video=False, out_dir=_tmp("p5000"), progress=False).metrics["heads"][0]
+                    video=False, out_dir=_tmp("tuned"), progress=False).metrics["heads"][0]
     for name in JOINT_ORDER:
         assert slow["joints"][name]["lag_ms"] > fast["joints"][name]["lag_ms"] + 15.0, name
         assert slow["joints"][name]["rms_error_deg"] > fast["joints"][name]["rms_error_deg"]
