@@ -77,7 +77,9 @@ class Plan:
     study: bool = True
     reg_candidates: tuple[RegSpec, ...] = (
         RegSpec("mlp", (512, 512), 0.2, label="mlp-512x2"),
-        RegSpec("mlp", (1024, 1024, 1024), 0.3, label="mlp-1024x3"),
+        # 512 wide, not 1024: a 1024x3 MLP (11 MB) wins validation by 0.004 nMSE but puts the
+        # four shipped models over the 25 MB budget
+        RegSpec("mlp", (512, 512, 512), 0.3, label="mlp-512x3"),
         RegSpec("conv", (256,), 0.2, channels=64, label="conv64-256"),
     )
 
