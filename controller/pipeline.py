@@ -288,8 +288,7 @@ class Pipeline:
             if len(x):
                 self._audio_wait.append(x)
                 self._audio_waiting += len(x)
-            count = need_fn() + self.regressor.latency_frames
-            needed = (count - 1) * self.mfcc.hop_samples + self.mfcc.lookahead_samples
+            needed = self.samples_for_next_output()
             if self.mfcc.samples_pushed + self._audio_waiting < needed:
                 if self.timing:
                     self._tick("mfcc", t0)
@@ -300,6 +299,23 @@ class Pipeline:
         if self.timing:
             t0 = self._tick("mfcc", t0)
         return self._motion(rows, energy, False, t0)
+
+    @property
+    def batch_frames(self) -> int:
+        """Frames released together (the post-filter's hop when it batches; else 1)."""
+        if getattr(self.filter, "input_frames_needed", None) is None:
+            return 1
+        return int(getattr(self.filter, "hop", 1))
+
+    def samples_for_next_output(self) -> int | None:
+        """Stream samples (counted from the start) that must have been pushed before the
+        next push can release frames; None when any push may (a filter that does not batch).
+        The runtime uses it to wake up for audio only when there is work to do."""
+        need_fn = getattr(self.filter, "input_frames_needed", None)
+        if need_fn is None:
+            return None
+        count = need_fn() + self.regressor.latency_frames
+        return (count - 1) * self.mfcc.hop_samples + self.mfcc.lookahead_samples
 
     def _take_audio(self) -> np.ndarray:
         """The samples held back by :meth:`push`, joined (and forgotten)."""

@@ -10,8 +10,10 @@ Threads and queues:
   A tick that wakes more than a whole period late skips the missed deadlines (``overruns``)
   instead of bursting to catch up.
 
-Each tick drains all audio that has arrived (audio ahead of the loop is consumed at once),
-pushes it through the pipeline, and writes one target. Motion frames are scheduled by
+Audio is pushed through the pipeline as soon as it arrives (the loop waits for the next
+deadline on the feeder's "arrived" event, not in a plain sleep), so a post-filter window's
+batch of work is done before the frames it completes are due; each tick then writes one
+target. Motion frames are scheduled by
 presentation time: frame *i* is due at ``capture time of its centre sample + D``, where the
 presentation delay ``D = look-ahead of the stages + one audio block + the source's delivery
 margin (``delivery_margin_s``: 0 for files, one block for a microphone) +
@@ -122,6 +124,11 @@ class AudioFeeder:
         self.blocks_in = 0
         self.error: BaseException | None = None
         self.finished = threading.Event()
+        self.arrived = threading.Event()  # set when the loop has work (see wake_at_sample)
+        # Set the event only once the stream has reached this many samples (the pipeline's
+        # next batch of work); None = on every block. Written by the control loop.
+        self.wake_at_sample: int | None = None
+        self.samples_in = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="headsync-audio", daemon=True)
 
@@ -144,10 +151,15 @@ class AudioFeeder:
                         self.queue.get_nowait()
                     self.overflows += 1
                     self.queue.put_nowait(block)
+                self.samples_in = int(block.start_sample) + len(block.samples)
+                wake_at = self.wake_at_sample
+                if wake_at is None or self.samples_in >= wake_at:
+                    self.arrived.set()
         except BaseException as exc:  # reported to the control loop, which goes to safe pose
             self.error = exc
         finally:
             self.finished.set()
+            self.arrived.set()
 
     def drain(self) -> list:
         """Every block queued so far (non-blocking)."""
@@ -377,19 +389,23 @@ class Runtime:
             self.player.start()
         flushed = False
         self._stream_start = time.monotonic()
+        # Big batches (the paper mode's 25-frame windows) are computed as soon as their audio
+        # arrives; small ones in the tick, which wakes this real-time thread less often: on
+        # the Dynamixel bus, waking it for every 2-frame window of the low-latency mode cost
+        # 24 bus errors in 3 s (the SDK's read thread busy-waits and times out), none so.
+        early = int(getattr(self.pipeline, "batch_frames", 1)) >= EARLY_BATCH_FRAMES
         while True:
-            wake = self._wait()
+            wake = self._wait(process_audio=early)
             if self._stop_reason is not None:
                 return
-            t0 = time.monotonic()
-            for block in self.feeder.drain():
-                self._push_block(block)
+            self._process_audio()
             if self.feeder.error is not None:
                 raise AudioInputError(f"audio input failed: {self.feeder.error}")
             if not flushed and self.feeder.exhausted:
+                t0 = time.monotonic()
                 self._enqueue(self._safe(self.pipeline.flush))
+                self.compute_ms.append((time.monotonic() - t0) * 1e3)
                 flushed = True
-            self.compute_ms.append((time.monotonic() - t0) * 1e3)
             self._play_tick(wake)
             if flushed and not self._pending:
                 self._stop_reason = self._stop_reason or "end of input"
@@ -517,11 +533,42 @@ class Runtime:
 
     # --- clock ------------------------------------------------------------------------------
 
-    def _wait(self) -> float:
-        """Sleep until the current deadline; return the wake-up time."""
-        remaining = self._deadline - time.monotonic()
-        if remaining > 0:
-            time.sleep(remaining)
+    def _process_audio(self) -> None:
+        """Push every block that has arrived through the pipeline (frames are queued for
+        their presentation times)."""
+        blocks = self.feeder.drain()
+        if not blocks:
+            return
+        t0 = time.monotonic()
+        for block in blocks:
+            self._push_block(block)
+        self.compute_ms.append((time.monotonic() - t0) * 1e3)
+        # Wake early again only when a block completes the pipeline's next batch: fewer
+        # wake-ups of this (real-time) thread leave a driver's bus thread alone.
+        need = getattr(self.pipeline, "samples_for_next_output", None)
+        self.feeder.wake_at_sample = need() if callable(need) else None
+
+    def _wait(self, process_audio: bool = False) -> float:
+        """Sleep until the current deadline; return the wake-up time.
+
+        With ``process_audio``, audio arriving before the deadline is processed at once
+        rather than at the next tick: the frames a block completes are computed while the
+        loop waits, so a tick only writes, and the compute time (a post-filter window's
+        batch: MFCC, regressor and autoencoder) never delays a write or makes a frame late.
+        """
+        while True:
+            remaining = self._deadline - time.monotonic()
+            if remaining <= 0:
+                break
+            if not process_audio:
+                time.sleep(remaining)
+                break
+            if not self.feeder.arrived.wait(remaining):
+                break
+            self.feeder.arrived.clear()
+            if self.feeder.error is not None:
+                break  # the caller goes to the safe pose at once
+            self._process_audio()
         wake = time.monotonic()
         if self._last_wake is not None and not self._skip_period:
             self.periods_ms.append((wake - self._last_wake) * 1e3)
@@ -643,6 +690,8 @@ class AudioInputError(RuntimeFailure):
     """The audio source failed mid-run (device gone, read error)."""
 
 
+# Process audio on arrival (between ticks) when the pipeline releases this many frames at once.
+EARLY_BATCH_FRAMES = 10
 # SCHED_FIFO priority of the control loop: above every normal process, below the kernel's own
 # real-time threads (50) and audio servers (typically 20 or more).
 REALTIME_PRIORITY = 10

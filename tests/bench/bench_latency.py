@@ -8,9 +8,11 @@ of the shipped speech sample (sim/assets/sample_speech.wav, 17.6 s) on the dry-r
 and once more on emulated Dynamixel servos over a pty (the SDK's sync write) for the bus share.
 The breakdown lists the look-ahead of each stage (algorithmic, from the stages), then what
 the runtime adds: one audio block, the source's delivery margin and the scheduling margin
-(together the presentation delay every frame is shown at), and the measured compute per tick
-and bus write. Uses the shipped models when all four exist, else small test models of the
-paper's shapes (tests/model_factory.py); every row says which.
+(together the presentation delay every frame is shown at), and the measured compute per
+audio block and bus write (the compute runs when a block arrives, between ticks, so it is not
+part of the latency unless it outlasts the slack before the frame's tick). Uses the shipped
+models when all four exist, else small test models of the paper's shapes
+(tests/model_factory.py); every row says which.
 """
 
 from __future__ import annotations
@@ -81,10 +83,10 @@ def _latency_rows(s: dict, mode: str, models: str, backend: str) -> list[dict]:
         {"group": "latency", "name": f"{mode} look-ahead ({backend})", "value": la, "unit": "ms",
          "detail": f"per stage: {stages}; runtime adds {added} -> presentation delay "
                    f"{s['presentation_delay_ms']:.1f} ms"},
-        {"group": "latency", "name": f"{mode} compute per tick ({backend})",
+        {"group": "latency", "name": f"{mode} compute per audio block ({backend})",
          "value": s["compute_ms"]["p50"], "unit": "ms",
          "detail": f"p99 {s['compute_ms']['p99']:.2f}, max {s['compute_ms']['max']:.2f} "
-                   "(drain audio + pipeline push, wall time)"},
+                   "(pipeline push on arrival, between ticks; wall time)"},
         {"group": "latency", "name": f"{mode} bus write ({backend})",
          "value": s["bus_ms"]["p50"], "unit": "ms",
          "detail": f"p99 {s['bus_ms']['p99']:.3f}, max {s['bus_ms']['max']:.3f}; "
