@@ -10,9 +10,16 @@ What this layer adds to the SDK, and why:
   never retried, the same packet would fail again);
 - one lock around the port: the bus is half duplex, so a goal write must never start while a
   servo is still answering a read issued by another thread;
-- sync reads that do not busy-wait: the SDK spins a core until the status packets arrive, so
-  :meth:`DynamixelBus.sync_read` sends the request, sleeps until the expected bytes are
-  buffered (or a short deadline passes) and only then lets the SDK parse them;
+- replies waited for asleep: the SDK's ``*TxRx`` functions spin a core until the status
+  packet arrives, which on a loaded machine starves the very thread (or, on a virtual bus,
+  the emulator) that is to answer, worst of all from the runtime's SCHED_FIFO thread at
+  shutdown. Every acknowledged instruction and sync read here is sent with the SDK's
+  ``txPacket``, the thread sleeps in ``select`` until the bytes are buffered, and the SDK's
+  ``rxPacket`` parses them;
+- status packets checked to be the answer: the SDK takes any status packet of the right ID
+  (and slices its data to the asked length, CRC bytes included when it is shorter), so a
+  reply that came after its timeout was read as the answer to the next instruction. Here
+  the ID, instruction 0x55, CRC and the data length must match what was asked;
 - EEPROM writes refused while torque is on (the servo would answer with an Access Error), and
   a :meth:`DynamixelBus.torque_disabled` context manager for doing them properly;
 - the USB adapter's latency timer checked on open (DESIGN.md: FTDI/U2D2 default 16 ms).
@@ -23,6 +30,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import select
 import termios
 import threading
 import time
@@ -51,7 +59,11 @@ SYSFS_USB_SERIAL = Path("/sys/bus/usb-serial/devices")
 PORT_ERRORS = (OSError, termios.error)
 # Slack on top of wire time and adapter latency before a status packet counts as missing:
 # covers the servo's processing and, on a virtual bus, the emulator thread being scheduled.
+# The default of DynamixelBus(reply_margin_ms=...); a profile's `reply_margin_ms` overrides it.
 REPLY_MARGIN_MS = 8.0
+# Protocol 2.0 instruction codes sent here through the SDK's txPacket, and the status code.
+INST_PING, INST_READ, INST_WRITE, INST_REBOOT = 0x01, 0x02, 0x03, 0x08
+INST_STATUS = 0x55
 
 
 class PortHandlerLike(Protocol):
@@ -72,20 +84,15 @@ class PortHandlerLike(Protocol):
 class PacketHandlerLike(Protocol):
     """The parts of ``dynamixel_sdk.Protocol2PacketHandler`` used here."""
 
-    def ping(self, port: PortHandlerLike, dxl_id: int) -> tuple[int, int, int]: ...
+    def txPacket(self, port: PortHandlerLike, txpacket: list[int]) -> int: ...  # noqa: N802
+    def rxPacket(self, port: PortHandlerLike,  # noqa: N802
+                 fast_option: bool) -> tuple[list[int], int]: ...
     def broadcastPing(self, port: PortHandlerLike) -> tuple[dict, int]: ...  # noqa: N802
-    def readTxRx(self, port: PortHandlerLike, dxl_id: int, address: int,  # noqa: N802
-                 length: int) -> tuple[list[int], int, int]: ...
-    def writeTxRx(self, port: PortHandlerLike, dxl_id: int, address: int,  # noqa: N802
-                  length: int, data: list[int]) -> tuple[int, int]: ...
     def writeTxOnly(self, port: PortHandlerLike, dxl_id: int, address: int,  # noqa: N802
                     length: int, data: list[int]) -> int: ...
-    def reboot(self, port: PortHandlerLike, dxl_id: int) -> tuple[int, int]: ...
     def syncReadTx(self, port: PortHandlerLike, start_address: int,  # noqa: N802
                    data_length: int, param: list[int], param_length: int,
                    fast_option: bool) -> int: ...
-    def readRx(self, port: PortHandlerLike, dxl_id: int,  # noqa: N802
-               length: int) -> tuple[list[int], int, int]: ...
     def getTxRxResult(self, result: int) -> str: ...  # noqa: N802
 
 
@@ -133,6 +140,7 @@ class BusStats:
     corrupt: int = 0
     retries: int = 0
     alerts: int = 0
+    stale: int = 0       # valid status packets that were not the answer asked for (discarded)
 
     @property
     def missing(self) -> int:
@@ -172,16 +180,20 @@ class DynamixelBus:
         max_retries: Extra attempts after a missing or corrupt status packet.
         sdk: The ``dynamixel_sdk`` module (a parameter only so that it is imported lazily).
         sysfs: Where Linux lists USB-serial adapters (their ``latency_timer``).
+        reply_margin_ms: Slack on top of wire time and adapter latency before a status packet
+            counts as missing.
     """
 
     def __init__(self, port_path: str, baud: int, max_retries: int = 3, sdk: Any = None,
-                 sysfs: Path = SYSFS_USB_SERIAL) -> None:
+                 sysfs: Path = SYSFS_USB_SERIAL, reply_margin_ms: float = REPLY_MARGIN_MS
+                 ) -> None:
         if sdk is None:
             import dynamixel_sdk as sdk
         self._sdk = sdk
         self.port_path = port_path
         self.baud = baud
         self.max_retries = max_retries
+        self.reply_margin_ms = float(reply_margin_ms)
         self.stats = BusStats()
         self.lock = threading.RLock()
         self.latency_ms = 0
@@ -238,7 +250,7 @@ class DynamixelBus:
     def reply_timeout_ms(self, n_bytes: int) -> float:
         """How long to wait for ``n_bytes`` of instruction and status before giving up."""
         wire_ms = n_bytes * 10.0 * 1000.0 / self.baud
-        return wire_ms + 2.0 * self.latency_ms + REPLY_MARGIN_MS
+        return wire_ms + 2.0 * self.latency_ms + self.reply_margin_ms
 
     # --- acknowledged single-servo instructions ------------------------------------------
 
@@ -283,6 +295,100 @@ class DynamixelBus:
         if port.getBytesAvailable():
             port.ser.reset_input_buffer()
 
+    # --- one instruction, one status packet ---------------------------------------------
+
+    def _transact(self, dxl_id: int, instruction: int, params: list[int], n_reply: int
+                  ) -> tuple[bytes, int, int]:
+        """Send one instruction to ``dxl_id`` and wait, asleep, for its status packet.
+
+        The SDK's ``txRxPacket`` spins a core until the reply comes and takes any status
+        packet of the right ID as the answer, whatever its length. Here the SDK's own
+        ``txPacket`` sends (header, stuffing, CRC) and ``rxPacket`` parses (header, 0x55, CRC),
+        but the thread sleeps in ``select`` until the bytes are there, and a status packet that
+        is not the answer (another ID, or a data length other than asked: a reply that came
+        after its timeout) is discarded and counted in ``stats.stale``.
+
+        Returns:
+            ``(data, comm_result, error)`` as the SDK's ``*TxRx`` functions do.
+        """
+        sdk = self._sdk
+        port = self.port
+        length = len(params) + 3            # instruction + params + CRC
+        tx = [0] * (length + 7)
+        tx[4], tx[5], tx[6], tx[7] = dxl_id, length & 0xFF, length >> 8, instruction
+        tx[8:8 + len(params)] = params
+        result = self._ph.txPacket(port, tx)
+        port.is_using = False
+        if result != sdk.COMM_SUCCESS:
+            return b"", result, 0
+        timeout_ms = self.reply_timeout_ms(len(tx) + STATUS_OVERHEAD + n_reply)
+        deadline = time.monotonic() + timeout_ms / 1000.0
+        answers, result, n_corrupt = self._receive({dxl_id: n_reply}, deadline)
+        if dxl_id in answers:
+            error, data = answers[dxl_id]
+            return data, sdk.COMM_SUCCESS, error
+        return b"", sdk.COMM_RX_CORRUPT if n_corrupt else result, 0
+
+    def _receive(self, wanted: dict[int, int], deadline: float
+                 ) -> tuple[dict[int, tuple[int, bytes]], int, int]:
+        """Status packets for ``wanted`` (id -> data length) until all came or ``deadline``.
+
+        Returns:
+            ``({id: (error byte, data)}, comm_result of the last failure, corrupt packets
+            seen)``. A servo that answers with an error number carries no data; that is
+            accepted too.
+        """
+        sdk = self._sdk
+        port = self.port
+        pending = dict(wanted)
+        got: dict[int, tuple[int, bytes]] = {}
+        last = sdk.COMM_RX_TIMEOUT
+        n_corrupt = 0
+        while pending:
+            shortest = STATUS_OVERHEAD + min(pending.values())
+            if not self._await_bytes(port, shortest, deadline):
+                last = sdk.COMM_RX_CORRUPT if port.getBytesAvailable() else sdk.COMM_RX_TIMEOUT
+                break
+            # The bytes are buffered: rxPacket only waits (spins) for a packet whose byte
+            # stuffing made it longer than expected, and at most until our deadline.
+            port.setPacketTimeoutMillis(max(0.0, (deadline - time.monotonic()) * 1000.0))
+            rx, result = self._ph.rxPacket(port, False)
+            if result != sdk.COMM_SUCCESS:
+                n_corrupt += result == sdk.COMM_RX_CORRUPT
+                last = result
+                continue
+            dxl_id, error = rx[4], rx[8]
+            n_data = (rx[5] | rx[6] << 8) - 4    # length counts instruction, error and CRC
+            want = pending.get(dxl_id)
+            if rx[7] != INST_STATUS or want is None or \
+                    not (n_data == want or (error & ~ALERT_BIT and n_data == 0)):
+                self.stats.stale += 1
+                log.debug("discarded a status packet of ID %d with %d data bytes (waiting "
+                          "for %s)", dxl_id, n_data, pending)
+                continue
+            got[dxl_id] = (error, bytes(rx[9:9 + n_data]))
+            del pending[dxl_id]
+        return got, last, n_corrupt
+
+    def _await_bytes(self, port: PortHandlerLike, n: int, deadline: float) -> bool:
+        """Sleep until ``n`` bytes are buffered on ``port`` (True) or ``deadline`` (False).
+
+        ``select`` wakes as soon as bytes arrive; while fewer than ``n`` are buffered it
+        would return at once, so the thread then sleeps the wire time of the missing bytes.
+        """
+        fd = port.ser.fileno()
+        while True:
+            have = port.getBytesAvailable()
+            if have >= n:
+                return True
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            if have:
+                time.sleep(min(left, max((n - have) * 10.0 / self.baud, 1e-4)))
+            else:
+                select.select([fd], [], [], left)
+
     def ping(self, dxl_id: int, retries: bool = True) -> int:
         """The model number of servo ``dxl_id``.
 
@@ -290,9 +396,9 @@ class DynamixelBus:
             CommunicationError: No answer (after the retries, if ``retries``).
         """
         def call() -> int:
-            model, result, error = self._ph.ping(self.port, dxl_id)
+            params, result, error = self._transact(dxl_id, INST_PING, [], 3)
             self._check("ping", dxl_id, result, error)
-            return model
+            return params[0] | params[1] << 8
 
         if not retries:
             with self.lock:
@@ -315,14 +421,9 @@ class DynamixelBus:
     def read(self, dxl_id: int, reg: Register) -> int:
         """Read one register (acknowledged, retried)."""
         def call() -> int:
-            data, result, error = self._ph.readTxRx(self.port, dxl_id, reg.address, reg.size)
+            params = [reg.address & 0xFF, reg.address >> 8, reg.size & 0xFF, reg.size >> 8]
+            data, result, error = self._transact(dxl_id, INST_READ, params, reg.size)
             self._check(f"read {reg.name}", dxl_id, result, error)
-            if len(data) != reg.size:
-                # The SDK takes any status packet of this ID, e.g. a late acknowledgement.
-                self.stats.corrupt += 1
-                raise CommunicationError(f"servo {dxl_id}: read {reg.name}: status packet "
-                                         f"with {len(data)} data bytes, not {reg.size}",
-                                         dxl_id, self._sdk.COMM_RX_CORRUPT)
             return reg.decode(data)
 
         return self._retry(f"read {reg.name}", dxl_id, call)
@@ -342,7 +443,8 @@ class DynamixelBus:
         data = list(reg.encode(value))
 
         def call() -> None:
-            result, error = self._ph.writeTxRx(self.port, dxl_id, reg.address, reg.size, data)
+            params = [reg.address & 0xFF, reg.address >> 8, *data]
+            _, result, error = self._transact(dxl_id, INST_WRITE, params, 0)
             self._check(f"write {reg.name} = {value}", dxl_id, result, error)
 
         self._retry(f"write {reg.name}", dxl_id, call)
@@ -378,9 +480,7 @@ class DynamixelBus:
                 port = self.port
                 deadline = time.monotonic() + self.reply_timeout_ms(
                     2 * STATUS_OVERHEAD + reg.size) / 1000.0
-                while port.getBytesAvailable() < STATUS_OVERHEAD and \
-                        time.monotonic() < deadline:
-                    time.sleep(0.0002)
+                self._await_bytes(port, STATUS_OVERHEAD, deadline)
                 port.ser.reset_input_buffer()
             except PORT_ERRORS as exc:
                 raise CommunicationError(f"servo {dxl_id}: write {reg.name}: port error: "
@@ -389,7 +489,7 @@ class DynamixelBus:
     def reboot(self, dxl_id: int) -> None:
         """Send the Reboot instruction (clears a hardware error; torque comes back off)."""
         def call() -> None:
-            result, error = self._ph.reboot(self.port, dxl_id)
+            _, result, error = self._transact(dxl_id, INST_REBOOT, [], 0)
             self._check("reboot", dxl_id, result, error)
 
         self._retry("reboot", dxl_id, call)
@@ -439,8 +539,9 @@ class DynamixelBus:
         """One Sync Read of ``length`` bytes from ``start`` on ``ids``, retried for the missing.
 
         The SDK would spin on the CPU until the status packets come; here the request is sent,
-        the thread sleeps until the expected bytes are buffered or the deadline passes, and
-        only then the SDK parses what arrived (with its own timeout already expired).
+        the thread sleeps in ``select`` until status packets are buffered, the SDK parses each,
+        and each is checked to be the answer (an asked ID, not yet answered, with ``length``
+        data bytes); anything else is discarded (``stats.stale``), see :meth:`_receive`.
 
         Returns:
             ``(data, errors)``: the bytes of each servo that answered, and the status error
@@ -474,31 +575,25 @@ class DynamixelBus:
             try:
                 self._drop_stale_input()
                 result = self._ph.syncReadTx(port, start, length, list(ids), len(ids), False)
+                port.is_using = False
                 if result != sdk.COMM_SUCCESS:
-                    port.is_using = False
                     self.stats.timeouts += len(ids)
                     return got, errs
-                port.setPacketTimeoutMillis(timeout_ms)
                 deadline = time.monotonic() + timeout_ms / 1000.0
-                # Sleep in short steps: the expected bytes take ~1 ms at 1 Mbps.
-                while port.getBytesAvailable() < expect and time.monotonic() < deadline:
-                    time.sleep(0.0002)
-                for dxl_id in ids:
-                    raw, result, error = self._ph.readRx(port, dxl_id, length)
-                    if result == sdk.COMM_SUCCESS and len(raw) != length:
-                        self.stats.corrupt += 1   # not the answer to this read
-                    elif result == sdk.COMM_SUCCESS:
-                        got[dxl_id] = bytes(raw)
-                        errs[dxl_id] = error
-                        if error & ALERT_BIT:
-                            self.stats.alerts += 1
-                    elif result == sdk.COMM_RX_CORRUPT:
-                        self.stats.corrupt += 1
-                    else:
-                        self.stats.timeouts += 1
+                answers, _, n_corrupt = self._receive({i: length for i in ids}, deadline)
             except PORT_ERRORS as exc:
                 raise CommunicationError(f"{self.port_path}: port error during sync read: "
                                          f"{exc}") from exc
+        for dxl_id, (error, raw) in answers.items():
+            if error & ~ALERT_BIT:
+                continue  # the servo refused the read (no data); counted as missing
+            got[dxl_id] = raw
+            errs[dxl_id] = error
+            if error & ALERT_BIT:
+                self.stats.alerts += 1
+        missing = len(ids) - len(got)
+        self.stats.corrupt += min(n_corrupt, missing)
+        self.stats.timeouts += max(0, missing - n_corrupt)
         return got, errs
 
 

@@ -58,6 +58,9 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
+# SCHED_FIFO priority of the serving thread when the OS allows it (see
+# _request_realtime_thread): above the control loop's, as servo firmware never waits for the host.
+SERVE_RT_PRIORITY = 20
 _TCGETS2 = 0x802C542A  # Linux ioctl: struct termios2 with the numeric c_ispeed/c_ospeed
 
 # Nested buses share one lowered switch interval.
@@ -108,6 +111,8 @@ class VirtualBus:
         honour_host_baud: servos ignore the host when its baud rate differs from theirs.
         tick_s: firmware timer period (watchdog, stall) while idle.
         switch_interval_s: GIL switch interval while the bus runs; None leaves it alone.
+        realtime: serve from a SCHED_FIFO thread when the OS allows it (servos answer on time
+            even on a loaded machine).
         reboot_s / overload_s: passed to the :class:`Emulator`.
     """
 
@@ -115,7 +120,8 @@ class VirtualBus:
                  physics: str | ServoPhysics = "simple", link: str | Path | None = None,
                  seed: int = 0, timed: bool = True, honour_host_baud: bool = True,
                  tick_s: float = 0.005, switch_interval_s: float | None = 5e-5,
-                 reboot_s: float = 0.05, overload_s: float = 0.5) -> None:
+                 reboot_s: float = 0.05, overload_s: float = 0.5, realtime: bool = True
+                 ) -> None:
         if profile is None:
             profile = default_profile()
         elif isinstance(profile, (str, Path)):
@@ -132,6 +138,7 @@ class VirtualBus:
         self.honour_host_baud = honour_host_baud
         self.tick_s = tick_s
         self.switch_interval_s = switch_interval_s
+        self.realtime = realtime
         self.stats = BusStats()
         self.faults = Faults()
         self.errors: list[tuple[float, int, ErrorCode, str]] = []
@@ -352,6 +359,8 @@ class VirtualBus:
         return buf[10] or None  # c_ospeed: the host's configured baud rate
 
     def _serve(self) -> None:
+        if self.realtime:
+            _request_realtime_thread()
         try:
             self._serve_loop()
         except Exception:  # the thread must not die silently: tests would only see timeouts
@@ -431,12 +440,13 @@ class VirtualBus:
                 outcome = self.emulator.handle_corrupt(dxl_id, inst, now, host_baud)
             self._send(outcome, now)
         for pk in packets:
-            # The packet has fully arrived once its bytes have crossed the (shared) line.
+            # The packet has fully arrived once its bytes have crossed the (shared) line. The
+            # servo acts on it at that time, but the thread does not sleep until then: each
+            # sleep of this thread is a wake-up that a loaded machine can delay by
+            # milliseconds, so the only sleep is the one before the status packets go out.
             t_done = max(now, self._bus_free) + wire_time_s(pk.size, baud)
             self._bus_free = t_done
-            if self.timed:
-                _sleep_until(t_done)
-            else:
+            if not self.timed:
                 t_done = time.monotonic()
             with self._cond:
                 self.stats.packets += 1
@@ -459,7 +469,15 @@ class VirtualBus:
             self.errors.append((t, dxl_id, code, detail))
 
     def _send(self, outcome: Outcome, t_done: float) -> None:
+        """Put the status packets on the line, one after the other, from ``t_done``.
+
+        They are written together once the last of them would have finished crossing the
+        wire: never earlier than a real bus delivers them, and with one wake-up of this thread
+        per instruction rather than one per servo.
+        """
         t = t_done
+        out = bytearray()
+        n_sent = n_corrupt = 0
         for reply in outcome.replies:
             with self._lock:
                 faults = self.faults
@@ -480,19 +498,23 @@ class VirtualBus:
             data = reply.data
             if corrupt:
                 data = data[:-2] + bytes([data[-2] ^ 0xFF, data[-1]])
-            if self.timed:
-                _sleep_until(end)
-            try:
-                os.write(self._master, data)
-            except BlockingIOError:
-                log.warning("virtual bus: host is not reading; status packet lost")
-                continue
-            except OSError:
-                return
-            with self._lock:
-                self.stats.replies += 1
-                if corrupt:
-                    self.stats.corrupted += 1
+                n_corrupt += 1
+            out += data
+            n_sent += 1
+        if not out:
+            return
+        if self.timed:
+            _sleep_until(t)
+        try:
+            os.write(self._master, bytes(out))
+        except BlockingIOError:
+            log.warning("virtual bus: host is not reading; status packets lost")
+            return
+        except OSError:
+            return
+        with self._lock:
+            self.stats.replies += n_sent
+            self.stats.corrupted += n_corrupt
 
 
 def _inst_name(pk: Packet) -> str:
@@ -509,6 +531,27 @@ def _share(rate: float, what: str) -> float:
     if not 0.0 <= rate <= 1.0:
         raise InputError(f"{what} rate {rate} must be within 0..1")
     return rate
+
+
+def _request_realtime_thread() -> bool:
+    """Put the calling (serving) thread on SCHED_FIFO when the OS allows it.
+
+    The emulated servos stand for microcontrollers of their own, which answer whatever the
+    host is doing. In one process with the host they share its CPUs and the GIL: at nice 10 on
+    a loaded 2-core machine a plain thread wakes up to 8 ms late, and while the host's own
+    SCHED_FIFO control thread waits for a reply the serving thread may not run at all. A
+    priority above the controller's (controller/runtime.py uses 10) keeps the servos
+    answering within the wire time. Without the permission the bus serves as before.
+    """
+    if not hasattr(os, "sched_setscheduler"):
+        return False
+    try:
+        # pid 0 is the calling thread on Linux
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(SERVE_RT_PRIORITY))
+    except (OSError, AttributeError) as exc:
+        log.debug("virtual bus thread without real-time scheduling: %s", exc)
+        return False
+    return True
 
 
 def _sleep_until(t: float) -> None:
