@@ -172,7 +172,9 @@ def generate_motion(prosody: Prosody, style: SpeakerStyle, rng: np.random.Genera
                 amp = size * ex * (0.6 + 0.8 * s) * np.exp(rng.normal(0.0, 0.3))
                 gdur = rng.uniform(*dur_range)
                 i0, b = bump(n, t - _lead(style, rng) * FS, 0.45 * gdur, 0.55 * gdur)
-                sign = rng.choice([-1.0, 1.0])
+                # a speaker's emphasis gestures go one way (their habit), so speech
+                # predicts them; random signs would average to nothing under MSE
+                sign = (1.0, style.yaw_gesture_sign, style.roll_gesture_sign)[axis]
                 _add(deg[:, axis], i0, b, sign * amp)
         if rng.random() > style.nod_prob:
             continue
@@ -180,7 +182,7 @@ def generate_motion(prosody: Prosody, style: SpeakerStyle, rng: np.random.Genera
         amp = float(np.clip(amp, *NOD_DEG))
         dur = float(np.clip(style.nod_dur_s * np.exp(rng.normal(0.0, 0.18)), *NOD_S))
         apex = t - _lead(style, rng) * FS
-        sign = 1.0 if rng.random() < 0.85 else -1.0  # mostly downward nods, some upward
+        sign = 1.0  # nods go down
         rise = dur * rng.uniform(0.35, 0.5)           # down quickly, back more slowly
         i0, b = bump(n, apex, rise, dur - rise)
         _add(deg[:, 0], i0, b, sign * amp)

@@ -66,6 +66,8 @@ class SpeakerStyle:
         breath_deg: breathing sway amplitude (pitch).
         pause_activity: scale of gesture and jitter activity in pauses relative to speech.
         micro_deg: std of the small 0.8-4 Hz micro-motion while speaking.
+        yaw_gesture_sign, roll_gesture_sign: the direction (+1/-1) of the speaker's yaw
+            and roll emphasis gestures.
     """
 
     name: str
@@ -107,6 +109,8 @@ class SpeakerStyle:
     breath_deg: float
     pause_activity: float
     micro_deg: float
+    yaw_gesture_sign: float
+    roll_gesture_sign: float
 
     def to_dict(self) -> dict:
         """Plain JSON-ready dict (tuples become lists)."""
@@ -174,23 +178,23 @@ def make_speakers(n: int, seed: int) -> list[SpeakerStyle]:
             pause_s=round(float(u(0.4, 0.9)), 4),
             listen_prob=round(float(u(0.12, 0.25)), 4),
             expressivity=round(float(np.exp(rng.normal(0.0, 0.2))), 4),
-            nod_prob=round(float(u(0.4, 0.7)), 4),
-            nod_deg=round(float(u(2.0, 3.0)), 4),
-            nod_dur_s=round(float(u(0.36, 0.54)), 4),
+            nod_prob=round(float(u(0.65, 0.8)), 4),
+            nod_deg=round(float(u(2.2, 3.3)), 4),
+            nod_dur_s=round(float(u(0.45, 0.6)), 4),
             rebound_prob=round(float(u(0.3, 0.7)), 4),
             lead_s=round(float(u(-0.04, 0.08)), 4),
             lead_jitter_s=round(float(u(0.02, 0.04)), 4),
             axis_weights=tuple(round(float(w), 4) for w in weights),
             yaw_gesture_prob=round(float(u(0.3, 0.6)), 4),
-            yaw_gesture_deg=round(float(weights[1] * u(2.2, 3.5)), 4),
+            yaw_gesture_deg=round(float(weights[1] * u(2.75, 4.4)), 4),
             roll_gesture_prob=round(float(u(0.2, 0.4)), 4),
-            roll_gesture_deg=round(float(weights[2] * u(1.7, 2.8)), 4),
+            roll_gesture_deg=round(float(weights[2] * u(2.1, 3.5)), 4),
             shake_prob=round(float(u(0.3, 0.6)), 4),
             turn_prob=round(float(u(0.35, 0.7)), 4),
             tilt_prob=round(float(u(0.35, 0.7)), 4),
             posture_deg=tuple(round(float(ex_post * w * u(lo, hi)), 4)
                               for w, (lo, hi) in zip(weights, ((2.6, 3.6), (2.8, 3.8),
-                                                               (2.5, 3.5)), strict=True)),
+                                                               (1.9, 2.6)), strict=True)),
             shift_dur_s=round(float(u(0.7, 1.1)), 4),
             accent_shift_prob=round(float(u(0.15, 0.35)), 4),
             yaw_roll=round(float(u(-0.9, -0.3)), 4),
@@ -198,12 +202,14 @@ def make_speakers(n: int, seed: int) -> list[SpeakerStyle]:
             nod_yaw=round(float(rng.choice([-1.0, 1.0]) * u(0.05, 0.2)), 4),
             syllable_deg=round(float(u(0.35, 0.7)), 4),
             drift_deg=tuple(round(float(drift_scale * u(lo, hi)), 4)
-                            for lo, hi in ((1.6, 2.6), (1.4, 2.4), (2.0, 3.0))),
+                            for lo, hi in ((1.6, 2.6), (1.4, 2.4), (1.5, 2.3))),
             drift_tau_s=round(float(u(2.0, 5.0)), 4),
             breath_hz=round(float(u(0.2, 0.33)), 4),
             breath_deg=round(float(u(0.2, 0.5)), 4),
             pause_activity=round(float(u(0.6, 0.9)), 4),
             micro_deg=round(float(u(0.09, 0.15)), 4),
+            yaw_gesture_sign=float(rng.choice([-1.0, 1.0])),
+            roll_gesture_sign=float(rng.choice([-1.0, 1.0])),
         ))
     return speakers
 
