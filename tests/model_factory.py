@@ -126,3 +126,23 @@ def write_config(path: Path, paper: tuple[Path, Path], low: tuple[Path, Path],
         f'[models.paper]\nregressor = "{paper[0]}"\npostfilter = "{paper[1]}"\n'
         f'[models.low_latency]\nregressor = "{low[0]}"\npostfilter = "{low[1]}"\n')
     return path
+
+
+def write_test_models_config(folder: Path, extra: str = "") -> Path:
+    """A config whose paper and low-latency models are small test models of the real shapes:
+    paper (51 frames, AE window 50 hop 25) and low-latency (future 2, AE hop 4 keep 44..48)."""
+    reg = write_regressor(folder, "reg", past=25, future=25, hidden=16)[0]
+    pf = write_postfilter(folder, "pf", window=50, hop=25, hidden=16)[0]
+    reg_ll = write_regressor(folder, "reg_ll", past=25, future=2, hidden=16, seed=1)[0]
+    pf_ll = write_postfilter(folder, "pf_ll", window=50, hop=4, keep=(44, 48), hidden=16,
+                             seed=1)[0]
+    return write_config(folder / "config.toml", (reg, pf), (reg_ll, pf_ll), extra=extra)
+
+
+def speechlike(seconds: float, seed: int = 0, rate: int = 16000) -> np.ndarray:
+    """Voiced bursts (150 Hz harmonics, 4 Hz syllable rate) with pauses and a little noise."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(int(seconds * rate)) / rate
+    voiced = sum(np.sin(2 * np.pi * 150 * k * t) / k for k in range(1, 8))
+    envelope = np.clip(np.sin(2 * np.pi * 4 * t), 0, None) * (np.sin(2 * np.pi * 0.7 * t) > -0.3)
+    return (0.3 * voiced * envelope + 0.003 * rng.standard_normal(len(t))).astype(np.float32)

@@ -19,7 +19,7 @@ from controller.config import load_config, load_profile, resolve_path
 from controller.dry_run import read_dry_run_record
 from controller.telemetry import read_telemetry
 from tests.conftest import require_executable
-from tests.model_factory import write_config, write_postfilter, write_regressor
+from tests.model_factory import speechlike, write_test_models_config
 
 SR = 16000
 REPO = Path(__file__).resolve().parent.parent
@@ -31,20 +31,8 @@ SUMMARY_KEYS = ("frames", "late_frames", "lookahead_ms", "latency_ms", "loop_jit
 def models(tmp_path_factory) -> Path:
     """Test models of the real shapes: paper (51 frames, AE 50/25) and a low-latency pair."""
     d = tmp_path_factory.mktemp("cli_models")
-    reg = write_regressor(d, "reg", past=25, future=25, hidden=16)[0]
-    pf = write_postfilter(d, "pf", window=50, hop=25, hidden=16)[0]
-    reg_ll = write_regressor(d, "reg_ll", past=25, future=2, hidden=16, seed=1)[0]
-    pf_ll = write_postfilter(d, "pf_ll", window=50, hop=4, keep=(44, 48), hidden=16, seed=1)[0]
-    return write_config(d / "config.toml", (reg, pf), (reg_ll, pf_ll),
-                        extra="[runtime]\nramp_s = 0.3\nstatus_interval_s = 0.25\n")
+    return write_test_models_config(d, extra="[runtime]\nramp_s = 0.3\nstatus_interval_s = 0.25\n")
 
-
-def speechlike(seconds: float, seed: int = 0) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    t = np.arange(int(seconds * SR)) / SR
-    voiced = sum(np.sin(2 * np.pi * 150 * k * t) / k for k in range(1, 8))
-    envelope = np.clip(np.sin(2 * np.pi * 4 * t), 0, None) * (np.sin(2 * np.pi * 0.7 * t) > -0.3)
-    return (0.3 * voiced * envelope + 0.003 * rng.standard_normal(len(t))).astype(np.float32)
 
 
 def wav_file(path: Path, seconds: float, seed: int = 0) -> Path:

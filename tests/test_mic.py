@@ -25,7 +25,7 @@ from controller.pipeline import build_pipeline, read_wav
 from controller.runtime import Runtime
 from controller.status import StatusLine
 from controller.telemetry import read_telemetry
-from tests.model_factory import write_config, write_postfilter, write_regressor
+from tests.model_factory import speechlike, write_test_models_config
 from tests.pulse import reinit_portaudio, start_pulse
 
 pytestmark = pytest.mark.system
@@ -73,20 +73,9 @@ def pulse(tmp_path_factory):
 @pytest.fixture(scope="module")
 def model_config(tmp_path_factory) -> Path:
     d = tmp_path_factory.mktemp("mic_models")
-    reg = write_regressor(d, "reg", past=25, future=25, hidden=16)[0]
-    pf = write_postfilter(d, "pf", window=50, hop=25, hidden=16)[0]
-    reg_ll = write_regressor(d, "reg_ll", past=25, future=2, hidden=16, seed=1)[0]
-    pf_ll = write_postfilter(d, "pf_ll", window=50, hop=4, keep=(44, 48), hidden=16, seed=1)[0]
-    return write_config(d / "config.toml", (reg, pf), (reg_ll, pf_ll),
-                        extra="[runtime]\nramp_s = 0.2\n[mapping.idle]\nenabled = false\n")
+    return write_test_models_config(
+        d, extra="[runtime]\nramp_s = 0.2\n[mapping.idle]\nenabled = false\n")
 
-
-def speechlike(seconds: float, seed: int = 0) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    t = np.arange(int(seconds * SR)) / SR
-    voiced = sum(np.sin(2 * np.pi * 150 * k * t) / k for k in range(1, 8))
-    envelope = np.clip(np.sin(2 * np.pi * 4 * t), 0, None) * (np.sin(2 * np.pi * 0.7 * t) > -0.3)
-    return (0.3 * voiced * envelope + 0.003 * rng.standard_normal(len(t))).astype(np.float32)
 
 
 def write_wav(path: Path, audio: np.ndarray) -> Path:

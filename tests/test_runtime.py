@@ -25,7 +25,7 @@ from controller.pipeline import Pipeline, build_pipeline
 from controller.runtime import AudioFeeder, Runtime
 from controller.status import StatusLine
 from controller.telemetry import read_telemetry
-from tests.model_factory import write_config, write_postfilter, write_regressor
+from tests.model_factory import speechlike, write_test_models_config
 
 SR = 16000
 START_POSE = np.array([0.3, -0.2, 0.1])
@@ -35,21 +35,8 @@ START_POSE = np.array([0.3, -0.2, 0.1])
 def model_config(tmp_path_factory) -> Path:
     """A config whose paper and low-latency models are small test models of the real shapes."""
     d = tmp_path_factory.mktemp("runtime_models")
-    reg = write_regressor(d, "reg", past=25, future=25, hidden=16)[0]
-    pf = write_postfilter(d, "pf", window=50, hop=25, hidden=16)[0]
-    reg_ll = write_regressor(d, "reg_ll", past=25, future=2, hidden=16, seed=1)[0]
-    pf_ll = write_postfilter(d, "pf_ll", window=50, hop=4, keep=(44, 48), hidden=16, seed=1)[0]
-    return write_config(d / "config.toml", (reg, pf), (reg_ll, pf_ll),
-                        extra="[runtime]\nramp_s = 0.2\nstatus_interval_s = 0.25\n")
+    return write_test_models_config(d, extra="[runtime]\nramp_s = 0.2\nstatus_interval_s = 0.25\n")
 
-
-def speechlike(seconds: float, seed: int = 0) -> np.ndarray:
-    """Voiced bursts (150 Hz harmonics, 4 Hz syllable rate) with pauses and a little noise."""
-    rng = np.random.default_rng(seed)
-    t = np.arange(int(seconds * SR)) / SR
-    voiced = sum(np.sin(2 * np.pi * 150 * k * t) / k for k in range(1, 8))
-    envelope = np.clip(np.sin(2 * np.pi * 4 * t), 0, None) * (np.sin(2 * np.pi * 0.7 * t) > -0.3)
-    return (0.3 * voiced * envelope + 0.003 * rng.standard_normal(len(t))).astype(np.float32)
 
 
 def write_wav(path: Path, audio: np.ndarray, rate: int = SR) -> Path:
