@@ -199,6 +199,8 @@ class RobotProfile:
     watchdog_ms: int = field(100, range=(0, 2540), doc="bus watchdog; 0 = off; 20 ms units")
     silence_timeout_ms: int = field(300, range=(20, 10000))
     max_retries: int = field(3, range=(0, 20))
+    reply_margin_ms: float = field(8.0, range=(0.5, 500.0),
+                                   doc="wait for a status packet beyond its wire time")
     hardware_error_policy: str = field("stop", choices=("stop", "reboot"))
     cooldown_s: float = field(5.0, range=(0.0, 600.0))
     shutdown: str = field("torque_off", choices=("torque_off", "hold"))

@@ -279,6 +279,7 @@ class DynamixelBus:
                     self._drop_stale_input()
                     return call()
                 except CommunicationError as exc:
+                    log.debug("%s (attempt %d)", exc, attempt + 1)
                     last = exc
                 except PORT_ERRORS as exc:  # the port went away under us
                     raise CommunicationError(f"servo {dxl_id}: {what}: port error: {exc}",
@@ -592,6 +593,10 @@ class DynamixelBus:
             if error & ALERT_BIT:
                 self.stats.alerts += 1
         missing = len(ids) - len(got)
+        if missing:
+            log.debug("sync read of %d bytes at %d: no answer from %s within %.1f ms "
+                      "(%d corrupt)", length, start, [i for i in ids if i not in got],
+                      timeout_ms, n_corrupt)
         self.stats.corrupt += min(n_corrupt, missing)
         self.stats.timeouts += max(0, missing - n_corrupt)
         return got, errs

@@ -177,7 +177,8 @@ class DynamixelHead:
         self.ids = [j.dxl_id for j in self.joints]
         self.stats = DriverStats()
         self.envelope = SafetyEnvelope.from_profile(profile, self.tick_s)
-        self.bus = DynamixelBus(self.port_path, profile.baud_rate, profile.max_retries)
+        self.bus = DynamixelBus(self.port_path, profile.baud_rate, profile.max_retries,
+                                reply_margin_ms=profile.reply_margin_ms)
         self.fault: str | None = None
         self.polls = 0                    # state reads started by the reader thread
         self.watchdog_trips = 0           # bus watchdog trips seen (and re-armed) while alive

@@ -33,6 +33,7 @@ from __future__ import annotations
 import array
 import contextlib
 import fcntl
+import gc
 import logging
 import os
 import random
@@ -113,6 +114,7 @@ class VirtualBus:
         switch_interval_s: GIL switch interval while the bus runs; None leaves it alone.
         realtime: serve from a SCHED_FIFO thread when the OS allows it (servos answer on time
             even on a loaded machine).
+        freeze_gc: ``gc.freeze()`` while the bus runs (see :meth:`start`).
         reboot_s / overload_s: passed to the :class:`Emulator`.
     """
 
@@ -120,8 +122,8 @@ class VirtualBus:
                  physics: str | ServoPhysics = "simple", link: str | Path | None = None,
                  seed: int = 0, timed: bool = True, honour_host_baud: bool = True,
                  tick_s: float = 0.005, switch_interval_s: float | None = 5e-5,
-                 reboot_s: float = 0.05, overload_s: float = 0.5, realtime: bool = True
-                 ) -> None:
+                 reboot_s: float = 0.05, overload_s: float = 0.5, realtime: bool = True,
+                 freeze_gc: bool = True) -> None:
         if profile is None:
             profile = default_profile()
         elif isinstance(profile, (str, Path)):
@@ -139,6 +141,7 @@ class VirtualBus:
         self.tick_s = tick_s
         self.switch_interval_s = switch_interval_s
         self.realtime = realtime
+        self.freeze_gc = freeze_gc
         self.stats = BusStats()
         self.faults = Faults()
         self.errors: list[tuple[float, int, ErrorCode, str]] = []
@@ -190,6 +193,12 @@ class VirtualBus:
         self._t0 = time.monotonic()
         self._running = True
         _lower_switch_interval(self.switch_interval_s)
+        if self.freeze_gc:
+            # The servos share the interpreter with the host: a full garbage collection in any
+            # thread holds the GIL for 40-90 ms in the HIL test's process (measured), and no
+            # servo answers meanwhile, which a real bus never does. Objects alive now move to
+            # the permanent generation, so collections while the bus runs stay short.
+            gc.freeze()
         self._thread = threading.Thread(target=self._serve, name="virtual-bus", daemon=True)
         self._thread.start()
         log.info("virtual bus on %s (%s)", self.link or self.port_path,
@@ -212,6 +221,8 @@ class VirtualBus:
         if self.link is not None and self.link.is_symlink():
             self.link.unlink()
         _restore_switch_interval(self.switch_interval_s)
+        if self.freeze_gc:
+            gc.unfreeze()
 
     def _close_fds(self) -> None:
         for fd in (self._master, self._slave):
