@@ -62,6 +62,13 @@ log = logging.getLogger(__name__)
 # SCHED_FIFO priority of the serving thread when the OS allows it (see
 # _request_realtime_thread): above the control loop's, as servo firmware never waits for the host.
 SERVE_RT_PRIORITY = 20
+# The reply margin a host needs on this bus (VirtualBus.reply_margin_ms, for the profile's
+# `reply_margin_ms`). Measured in the 10 s HIL run at nice 10 on the loaded 2-core machine
+# (/work/notes/readme_bridge.md): with a real-time serving thread replies came within 1.3 ms
+# of their wire time, so the hardware default of 8 ms holds; without one they came up to
+# 8 ms late, so the host waits 20 ms.
+HOST_MARGIN_REALTIME_MS = 8.0
+HOST_MARGIN_PLAIN_MS = 20.0
 _TCGETS2 = 0x802C542A  # Linux ioctl: struct termios2 with the numeric c_ispeed/c_ospeed
 
 # Nested buses share one lowered switch interval.
@@ -142,6 +149,8 @@ class VirtualBus:
         self.switch_interval_s = switch_interval_s
         self.realtime = realtime
         self.freeze_gc = freeze_gc
+        self.serving_realtime = False    # whether the serving thread got SCHED_FIFO
+        self._served = threading.Event()
         self.stats = BusStats()
         self.faults = Faults()
         self.errors: list[tuple[float, int, ErrorCode, str]] = []
@@ -201,6 +210,7 @@ class VirtualBus:
             gc.freeze()
         self._thread = threading.Thread(target=self._serve, name="virtual-bus", daemon=True)
         self._thread.start()
+        self._served.wait(timeout=2.0)
         log.info("virtual bus on %s (%s)", self.link or self.port_path,
                  ", ".join(f"id {s.id} {s.model}" for s in self.emulator.servos))
         return self.port_path
@@ -230,6 +240,13 @@ class VirtualBus:
                 with contextlib.suppress(OSError):
                     os.close(fd)
         self._master = self._slave = -1
+
+    @property
+    def reply_margin_ms(self) -> float:
+        """The reply margin a host needs on this bus (for the profile's ``reply_margin_ms``):
+        the hardware default when the servos are served in real time, more when they share
+        the CPUs with everything else."""
+        return HOST_MARGIN_REALTIME_MS if self.serving_realtime else HOST_MARGIN_PLAIN_MS
 
     @property
     def path(self) -> str:
@@ -370,8 +387,8 @@ class VirtualBus:
         return buf[10] or None  # c_ospeed: the host's configured baud rate
 
     def _serve(self) -> None:
-        if self.realtime:
-            _request_realtime_thread()
+        self.serving_realtime = self.realtime and _request_realtime_thread()
+        self._served.set()
         try:
             self._serve_loop()
         except Exception:  # the thread must not die silently: tests would only see timeouts

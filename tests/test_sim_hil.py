@@ -8,6 +8,8 @@ physics behind the virtual bus records the head's joint angles at every 2 ms ste
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -44,6 +46,9 @@ def hil(tmp_path_factory):
     physics = MujocoServoPhysics(profile, record=True)
     telemetry = d / "hil.csv"
     with VirtualBus(profile, physics=physics) as bus:
+        # The emulated servos run in this process: the bus says how long a host must wait
+        # for their replies here (8 ms, the hardware default, when it serves in real time).
+        profile = dataclasses.replace(profile, reply_margin_ms=bus.reply_margin_ms)
         driver = DynamixelHead(profile, config, bus.port_path)
         runtime = Runtime(config, profile, driver, build_pipeline(config, profile=profile),
                           open_input(str(wav), config.audio, realtime=True),
