@@ -357,6 +357,8 @@ class DynamixelBus:
             if result != sdk.COMM_SUCCESS:
                 n_corrupt += result == sdk.COMM_RX_CORRUPT
                 last = result
+                if len(wanted) == 1:
+                    break  # most likely the one answer, broken: retry now, not at the deadline
                 continue
             dxl_id, error = rx[4], rx[8]
             n_data = (rx[5] | rx[6] << 8) - 4    # length counts instruction, error and CRC
