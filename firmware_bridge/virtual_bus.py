@@ -469,13 +469,18 @@ class VirtualBus:
             self._send(outcome, now)
         for pk in packets:
             # The packet has fully arrived once its bytes have crossed the (shared) line. The
-            # servo acts on it at that time, but the thread does not sleep until then: each
-            # sleep of this thread is a wake-up that a loaded machine can delay by
-            # milliseconds, so the only sleep is the one before the status packets go out.
-            t_done = max(now, self._bus_free) + wire_time_s(pk.size, baud)
+            # servo acts on it at that time, but the thread does not sleep for the packet's
+            # own wire time: each sleep of this thread is a wake-up that a loaded machine can
+            # delay by milliseconds. It only waits while the line is still busy with earlier
+            # packets (a host writing faster than the baud rate), so that the servos never run
+            # ahead of the wire.
+            start = max(now, self._bus_free)
+            t_done = start + wire_time_s(pk.size, baud)
             self._bus_free = t_done
             if not self.timed:
                 t_done = time.monotonic()
+            elif start > now:
+                _sleep_until(start)
             with self._cond:
                 self.stats.packets += 1
                 self.stats.instructions[_inst_name(pk)] += 1
