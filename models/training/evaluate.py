@@ -195,6 +195,14 @@ def _metric_row(ref: np.ndarray, pred: np.ndarray, vad: np.ndarray) -> dict:
     return m
 
 
+def _shipped_postfilter_design(models_dir: Path) -> str | None:
+    """Label of the post-filter design that training shipped, from its training record."""
+    record = models_dir / "report_data" / "training.json"
+    if not record.exists():
+        return None
+    return json.loads(record.read_text()).get("selection", {}).get("postfilter", {}).get("chosen")
+
+
 def evaluate_models(ds: Dataset, models_dir: Path, candidates_dir: Path | None = None,
                     split: str = "test") -> dict:
     """Evaluate the shipped models on ``split``; returns the results dictionary."""
@@ -213,6 +221,8 @@ def evaluate_models(ds: Dataset, models_dir: Path, candidates_dir: Path | None =
     ae_ll = _load_filter(models_dir / "postfilter_lowlatency.onnx")
     paper_path = candidates_dir / "postfilter_paperdesign.onnx"
     paper_ae = _load_filter(paper_path) if paper_path.exists() else None
+    if paper_ae is None and _shipped_postfilter_design(models_dir) == "paper":
+        paper_ae = ae  # the shipped post-filter is the paper's design: no separate copy kept
     norm = Norm.from_json(ae.model.card.raw["input_norm"])
 
     preds = [reg.offline(u.mfcc) for u in utts]

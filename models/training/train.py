@@ -351,7 +351,7 @@ def run_training(ds: Dataset, out: Path, plan: Plan, progress: bool = True,
                     ae_val),
                    ("postfilter_lowlatency", ll_ae, ll_ae_spec, LOW_LATENCY_LAYOUT, out,
                     ll_val)]
-        if "paper" in ae_results:
+        if "paper" in ae_results and chosen != "paper":  # else postfilter.onnx is that design
             exports.append(("postfilter_paperdesign", ae_results["paper"], specs["paper"],
                             PAPER_LAYOUT, cand_dir, ae_val))
         for name, res, spec, layout, folder, table in exports:
