@@ -318,7 +318,9 @@ def evaluate_models(ds: Dataset, models_dir: Path, candidates_dir: Path | None =
 def targets(results: dict) -> list[dict]:
     """The issue's targets, checked against the results: name, ok, detail."""
     rows = results["filters"]
-    others = [k for k in rows if k not in ("ProposedF", "NonFilter")]
+    # PaperAE is a variant of the proposed filter (the same model when the paper's design
+    # wins), not a competitor
+    others = [k for k in rows if k not in ("ProposedF", "NonFilter", "PaperAE")]
     p = rows["ProposedF"]
     out = []
     for key, better, label in (("normalised_mse", min, "lowest MSE"),

@@ -156,7 +156,44 @@ def _targets_section(results: dict | None, bench: dict | None, sizes_mb: float |
                      "met" if bench["ms"] <= 1.0 else "**MISSED**",
                      f"median {bench['ms']:.3f} ms per window (batch of 1)"])
     lines.append(_table(["target", "status", "measured"], rows))
-    return "\n".join(lines)
+    why = _missed_targets_explained(results, [t for t in targets(results) if not t["ok"]])
+    return "\n".join(lines + why)
+
+
+def _missed_targets_explained(results: dict, missed: list[dict]) -> list[str]:
+    """Why each missed target is missed, from the numbers of this evaluation."""
+    if not missed:
+        return []
+    rows = results["filters"]
+    names = " ".join(t["name"] for t in missed)
+    out = ["", "Why the missed targets are missed:", ""]
+    nmse = rows["NonFilter"]["normalised_mse"]
+    if "MSE" in names or "KL" in names or "CCA" in names:
+        out.append(
+            f"- The regressor's output on the test speakers has nMSE {nmse:.3f} before any "
+            "filter: no better than predicting the mean pose (1.0). The synthesised corpus "
+            "lets a speech regressor explain only a small share of the motion (`make bench`, "
+            "row \"learnable share\"); under an MSE loss the regressor then predicts a "
+            "narrow, low-amplitude motion, so every filter's MSE stays near 1 and the "
+            "distributions (KL) stay far from the ground truth's.")
+    if "KL" in names:
+        sway = rows.get("LoudnessSway", {}).get("symmetrised_kl")
+        if sway is not None:
+            out.append(
+                f"- LoudnessSway has the lowest KL ({sway:.3f}) because its amplitude is set "
+                "to the training spread per axis, whatever the speech; it has the highest MSE.")
+    if "CCA" in names:
+        out.append(
+            "- Local CCA (first canonical correlation of two 3-D signals over 50 frames) is "
+            "close to 1 for any pair of smooth motions: within 500 ms smooth motion is "
+            "nearly linear, and two 3-D lines always correlate. The smoothest output wins "
+            "it, so it cannot rank filters on this data.")
+    if "gaussian" in names:
+        out.append(
+            "- On i.i.d. Gaussian noise over smooth motion a well-chosen linear low-pass is "
+            "close to optimal, and the best Gaussian sigma here is chosen on the test data "
+            "itself, while the autoencoder is one model trained for both noise kinds.")
+    return out
 
 
 def _selection_section(training: dict | None) -> str:
