@@ -15,21 +15,16 @@ from controller.driver import JOINT_ORDER
 XL430_PROFILE = REPO_ROOT / "config/robots/xl430_head.toml"
 RECORDED_MOTION = Path(__file__).resolve().parent / "data" / "sim_recorded_motion.csv"
 SAMPLE_SPEECH = REPO_ROOT / "sim/assets/sample_speech.wav"
-# Position P and D gains of an XL430-W250 head tuned to follow speech-like motion within
-# 30 ms: the shipped profile's P 800 lags ~60 ms; P 5000 alone follows within 30 ms but rings
-# (damping ratio ~0.2), so that the jitter of a real bus shakes it; D 2500 damps it
-# (sim/model/README.md, "What the gains mean for tracking").
-TUNED_P_GAIN = 7000
-TUNED_D_GAIN = 2500
+# The XL430-W250 head with the stiffer, damped position loop that follows within 30 ms
+XL430_STIFF_PROFILE = REPO_ROOT / "config/robots/xl430_head_stiff.toml"
 
 
-def tuned_xl430(p_gain: int = TUNED_P_GAIN, d_gain: int | None = None):
-    """The shipped XL430-W250 head profile with a stiffer, damped position loop on every
-    joint (D = TUNED_D_GAIN with the tuned P, else 0 unless given)."""
-    if d_gain is None:
-        d_gain = TUNED_D_GAIN if p_gain == TUNED_P_GAIN else 0
-    profile = load_profile(XL430_PROFILE)
-    joints = {n: dataclasses.replace(profile.joint(n), p_gain=p_gain, d_gain=d_gain)
+def tuned_xl430(p_gain: int | None = None):
+    """The shipped stiff XL430-W250 head profile; with ``p_gain``, that P and no D instead."""
+    profile = load_profile(XL430_STIFF_PROFILE)
+    if p_gain is None:
+        return profile
+    joints = {n: dataclasses.replace(profile.joint(n), p_gain=p_gain, d_gain=0)
               for n in JOINT_ORDER}
     return dataclasses.replace(profile, joints=joints)
 
