@@ -45,7 +45,8 @@ train: setup ## regenerate the corpus and retrain the shipped models (about an h
 	$(VENV)/bin/headsync train --synth --out models
 
 report: setup ## regenerate models/REPORT.md and its figures from the shipped models
-	$(VENV)/bin/headsync report --out models
+	test -f $(OUT)/corpus/corpus.json || $(VENV)/bin/headsync corpus synth --out $(OUT)/corpus
+	$(VENV)/bin/headsync report --out models --corpus $(OUT)/corpus
 
 lint: setup ## ruff
 	$(VENV)/bin/ruff check .
