@@ -558,15 +558,20 @@ class Emulator:
                 continue
             address = p.params[0] | p.params[1] << 8
             length = p.params[2] | p.params[3] << 8
-            if not self._level_allows(s, Instruction.READ):
-                continue
-            try:
-                s.check_read(address, length)
-            except WriteRefused as exc:
-                self._refuse(out, s, exc, True)
-                continue
-            s.refresh(self.physics, now)
-            self._reply(out, s, 0, s.read_bytes(address, length))
+            self._answer_read(s, Instruction.READ, address, length, out, now)
+
+    def _answer_read(self, s: VirtualServo, instruction: Instruction, address: int,
+                     length: int, out: Outcome, now: float) -> None:
+        """One servo's status packet for a READ, SYNC_READ or BULK_READ of its registers."""
+        if not self._level_allows(s, instruction):
+            return
+        try:
+            s.check_read(address, length)
+        except WriteRefused as exc:
+            self._refuse(out, s, exc, True)
+            return
+        s.refresh(self.physics, now)
+        self._reply(out, s, 0, s.read_bytes(address, length))
 
     def _write_inst(self, p: Packet, targets: list[VirtualServo], out: Outcome,
                     now: float) -> None:
@@ -669,15 +674,8 @@ class Emulator:
         by_id = {s.id: s for s in targets}
         for dxl_id in p.params[4:]:
             s = by_id.get(dxl_id)
-            if s is None or not self._level_allows(s, Instruction.SYNC_READ):
-                continue
-            try:
-                s.check_read(address, length)
-            except WriteRefused as exc:
-                self._refuse(out, s, exc, True)
-                continue
-            s.refresh(self.physics, now)
-            self._reply(out, s, 0, s.read_bytes(address, length))
+            if s is not None:
+                self._answer_read(s, Instruction.SYNC_READ, address, length, out, now)
 
     def _fast_sync_read(self, p: Packet, targets: list[VirtualServo], out: Outcome,
                         now: float) -> None:
@@ -732,15 +730,8 @@ class Emulator:
             address = p.params[k + 1] | p.params[k + 2] << 8
             length = p.params[k + 3] | p.params[k + 4] << 8
             s = by_id.get(dxl_id)
-            if s is None or not self._level_allows(s, Instruction.BULK_READ):
-                continue
-            try:
-                s.check_read(address, length)
-            except WriteRefused as exc:
-                self._refuse(out, s, exc, True)
-                continue
-            s.refresh(self.physics, now)
-            self._reply(out, s, 0, s.read_bytes(address, length))
+            if s is not None:
+                self._answer_read(s, Instruction.BULK_READ, address, length, out, now)
 
     def _bulk_write(self, p: Packet, targets: list[VirtualServo], out: Outcome,
                     now: float) -> None:

@@ -63,12 +63,12 @@ log = logging.getLogger(__name__)
 # _request_realtime_thread): above the control loop's, as servo firmware never waits for the host.
 SERVE_RT_PRIORITY = 20
 # The reply margin a host needs on this bus (VirtualBus.reply_margin_ms, for the profile's
-# `reply_margin_ms`). Measured in the 10 s HIL run at nice 10 on the loaded 2-core machine
-# (/work/notes/readme_bridge.md): with a real-time serving thread replies came within 1.3 ms
-# of their wire time, so the hardware default of 8 ms holds; without one they came up to
-# 8 ms late, so the host waits 20 ms.
-HOST_MARGIN_REALTIME_MS = 8.0
-HOST_MARGIN_PLAIN_MS = 20.0
+# `reply_margin_ms`). The emulated servos run in the host's process and share its GIL: in the
+# 10 s HIL run alone, a real-time serving thread replied within 1.3 ms of the wire time, but
+# inside the full test suite the same run counted 3 bus errors (about 200 state reads) with
+# the hardware default of 8 ms; a plain thread replied up to 8 ms late even alone. So a host
+# waits 20 ms here either way (a real servo replies within microseconds).
+HOST_MARGIN_MS = 20.0
 _TCGETS2 = 0x802C542A  # Linux ioctl: struct termios2 with the numeric c_ispeed/c_ospeed
 
 # Nested buses share one lowered switch interval.
@@ -244,9 +244,8 @@ class VirtualBus:
     @property
     def reply_margin_ms(self) -> float:
         """The reply margin a host needs on this bus (for the profile's ``reply_margin_ms``):
-        the hardware default when the servos are served in real time, more when they share
-        the CPUs with everything else."""
-        return HOST_MARGIN_REALTIME_MS if self.serving_realtime else HOST_MARGIN_PLAIN_MS
+        more than on hardware, as the emulated servos share the host's process and GIL."""
+        return HOST_MARGIN_MS
 
     @property
     def path(self) -> str:

@@ -47,7 +47,7 @@ def hil(tmp_path_factory):
     telemetry = d / "hil.csv"
     with VirtualBus(profile, physics=physics) as bus:
         # The emulated servos run in this process: the bus says how long a host must wait
-        # for their replies here (8 ms, the hardware default, when it serves in real time).
+        # for their replies here.
         profile = dataclasses.replace(profile, reply_margin_ms=bus.reply_margin_ms)
         driver = DynamixelHead(profile, config, bus.port_path)
         runtime = Runtime(config, profile, driver, build_pipeline(config, profile=profile),
@@ -81,7 +81,7 @@ def hil(tmp_path_factory):
 def test_no_bus_errors_and_every_frame_written(hil) -> None:
     s = hil["summary"]
     assert hil["bus_errors"] == []
-    assert s["bus_errors"] == 0
+    assert s["bus_errors"] == 0, s["driver"]
     assert s["driver"]["hardware_errors"] == 0
     frames = hil["frames"]
     assert np.all(np.diff(frames) >= 1), "frames repeated or out of order"
