@@ -326,7 +326,7 @@ def test_shipped_models_run_with_the_default_config(tmp_path, mode):
     assert p.returncode == 0, err
     s = json.loads(summary.read_text())
     assert s["frames"] > 150 and s["bus_errors"] == 0
-    # Shown at the presentation delay, never before the look-ahead allows; the latency
-    # targets themselves are `make bench` rows (bench_latency).
-    assert s["lookahead_ms"] <= s["latency_ms"]["p50"] <= s["presentation_delay_ms"] + 2.0
+    # Shown at the first 10 ms tick at or after the presentation delay, never before the
+    # look-ahead allows; the latency targets themselves are `make bench` rows (bench_latency).
+    assert s["lookahead_ms"] <= s["latency_ms"]["p50"] <= s["presentation_delay_ms"] + 10.0
     assert s["latency_ms"]["p99"] <= s["presentation_delay_ms"] + 50.0
