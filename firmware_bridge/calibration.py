@@ -28,7 +28,6 @@ from pathlib import Path
 from controller.config import JOINTS, RobotProfile
 from controller.errors import InputError
 from controller.settings import from_dict, load_toml
-from firmware_bridge import tables
 
 CALIBRATED_KEYS = ("zero_offset_rad", "min_rad", "max_rad", "neutral_rad")
 DEFAULT_MIN_SPAN_RAD = math.radians(10.0)
@@ -193,8 +192,3 @@ def write_profile(path: str | Path, values: dict[str, JointCalibration]) -> Path
         raise
     load_toml(path)  # a last sanity check that what is on disk reads back
     return backup
-
-
-def reported_angle(ticks: int) -> float:
-    """Present Position ticks -> reported angle (radians from the centre tick)."""
-    return tables.ticks_to_rad(ticks)

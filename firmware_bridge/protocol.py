@@ -378,8 +378,3 @@ class StreamParser:
             if isinstance(self._try_packet(buf, start), Packet):
                 return start
             pos = start + 1
-
-
-def split_status_stream(data: bytes) -> list[Packet]:
-    """Parse every packet in ``data`` (a convenience for tests)."""
-    return StreamParser().feed(data)

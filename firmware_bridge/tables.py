@@ -20,7 +20,7 @@ from __future__ import annotations
 import functools
 import json
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import IntFlag, StrEnum
 from pathlib import Path
@@ -264,11 +264,6 @@ def register(model: str, name: str) -> Register:
     if name not in table:
         raise KeyError(f"{model} has no register {name!r}")
     return table[name]
-
-
-def by_address(model: str) -> Mapping[int, Register]:
-    """Registers of ``model`` keyed by their start address."""
-    return {r.address: r for r in _load(model)[1].values()}
 
 
 def load_register(model: str) -> Register:

@@ -285,10 +285,6 @@ class VirtualBus:
         """Wait until ``n`` packets carrying goal positions have arrived since the start."""
         return self.wait_for(lambda: self.goal_writes >= n, timeout)
 
-    def wait_for_packets(self, n: int, timeout: float) -> bool:
-        """Wait until ``n`` valid instruction packets have arrived since the start."""
-        return self.wait_for(lambda: self.stats.packets >= n, timeout)
-
     def errors_of(self, code: ErrorCode) -> list[tuple[float, int, ErrorCode, str]]:
         """Errors the servos answered (or would have, for sync/bulk writes) with ``code``."""
         with self._lock:

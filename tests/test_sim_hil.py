@@ -41,7 +41,11 @@ def hil(tmp_path_factory):
 
     d = tmp_path_factory.mktemp("hil")
     wav, _ = speech_clip(d / "speech.wav", start_s=0.3, seconds=SECONDS)
-    config = shipped_models_config({"runtime": {"ramp_s": 0.3}})
+    # The emulated servos and their physics share this process and its two cores with the
+    # pipeline: a wider scheduling margin keeps frames from coming late (a late or superseded
+    # frame is a one-tick hold in the command, which the SPARC comparison below is sensitive
+    # to; a CI run with the default 5 ms had 2 late frames and SPARC 5.1 % apart).
+    config = shipped_models_config({"runtime": {"ramp_s": 0.3, "latency_margin_ms": 20.0}})
     profile = tuned_xl430()
     physics = MujocoServoPhysics(profile, record=True)
     telemetry = d / "hil.csv"

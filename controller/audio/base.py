@@ -47,10 +47,6 @@ class AudioBlock:
     def duration_s(self) -> float:
         return len(self.samples) / SAMPLE_RATE_HZ
 
-    def time_of(self, sample: int) -> float:
-        """Capture time (monotonic s) of stream sample ``sample`` (may lie outside the block)."""
-        return self.t_capture + (sample - self.start_sample) / SAMPLE_RATE_HZ
-
 
 @dataclass
 class SourceStats:

@@ -446,8 +446,3 @@ def _splits_from_meta(meta: dict, speakers: list[str], recordings: list[Recordin
                     "using automatic splits")
         return None
     return out
-
-
-def in_split(recording: Recording, members: list[str]) -> bool:
-    """Whether a recording belongs to a split given by speaker or ``speaker/utterance``."""
-    return recording.speaker in members or f"{recording.speaker}/{recording.name}" in members
