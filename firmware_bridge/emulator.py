@@ -669,11 +669,8 @@ class Emulator:
                    now: float) -> None:
         if p.id != BROADCAST_ID or len(p.params) < 5:
             return
-        address = p.params[0] | p.params[1] << 8
-        length = p.params[2] | p.params[3] << 8
-        by_id = {s.id: s for s in targets}
-        for dxl_id in p.params[4:]:
-            s = by_id.get(dxl_id)
+        address, length, servos = _sync_read_request(p, targets)
+        for s in servos:
             if s is not None:
                 self._answer_read(s, Instruction.SYNC_READ, address, length, out, now)
 
@@ -682,12 +679,9 @@ class Emulator:
         """Fast Sync Read (0x8A): one status packet (ID 0xFE) carrying every servo's data."""
         if p.id != BROADCAST_ID or len(p.params) < 5:
             return
-        address = p.params[0] | p.params[1] << 8
-        length = p.params[2] | p.params[3] << 8
-        by_id = {s.id: s for s in targets}
+        address, length, servos = _sync_read_request(p, targets)
         chunks: list[tuple[VirtualServo, int, bytes]] = []
-        for dxl_id in p.params[4:]:
-            s = by_id.get(dxl_id)
+        for s in servos:
             if s is None or not self._level_allows(s, Instruction.FAST_SYNC_READ):
                 return  # a missing servo breaks the chain: no complete packet
             try:
@@ -791,3 +785,12 @@ _HANDLERS: dict[int, Callable[[Emulator, Packet, list[VirtualServo], Outcome, fl
 }
 
 __all__ = ["Emulator", "Outcome", "Reply", "VirtualServo", "WriteRefused", "build_packet"]
+
+
+def _sync_read_request(p: Packet, targets: list[VirtualServo]
+                       ) -> tuple[int, int, list[VirtualServo | None]]:
+    """(address, length, the addressed servos in order, None where an ID is absent) of a
+    (Fast) Sync Read."""
+    by_id = {s.id: s for s in targets}
+    return (p.params[0] | p.params[1] << 8, p.params[2] | p.params[3] << 8,
+            [by_id.get(dxl_id) for dxl_id in p.params[4:]])

@@ -251,6 +251,20 @@ class TrainResult:
     stopped: str = ""
 
 
+def finish_training(result: TrainResult, model: nn.Module, best_state: dict, bar, t0: float,
+                    label: str) -> TrainResult:
+    """End of a training loop: close the progress bar, restore the best epoch's weights,
+    record the time and log the outcome."""
+    if bar is not None:
+        bar.close()
+    model.load_state_dict(best_state)
+    model.eval()
+    result.seconds = time.perf_counter() - t0
+    log.info("%s: best val %.4f at epoch %d (%s, %.0f s)", label, result.best_val,
+             result.best_epoch, result.stopped, result.seconds)
+    return result
+
+
 def train_autoencoder(spec: AESpec, train: WindowTable, val_sets: list[FixedSet],
                       drop_value: np.ndarray, budget: Budget, seed: int = 0,
                       progress: bool = False, select_on: list[str] | None = None
@@ -317,14 +331,7 @@ def train_autoencoder(spec: AESpec, train: WindowTable, val_sets: list[FixedSet]
             break
     else:
         result.stopped = f"max epochs {budget.max_epochs}"
-    if bar is not None:
-        bar.close()
-    model.load_state_dict(best_state)
-    model.eval()
-    result.seconds = time.perf_counter() - t0
-    log.info("AE %s: best val %.4f at epoch %d (%s, %.0f s)", spec.label, result.best_val,
-             result.best_epoch, result.stopped, result.seconds)
-    return result
+    return finish_training(result, model, best_state, bar, t0, f"AE {spec.label}")
 
 
 def low_latency_row_weights(window: int, keep_start: int, keep_stop: int,

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from models.training.autoencoder import Budget, TrainResult
+from models.training.autoencoder import Budget, TrainResult, finish_training
 from models.training.data import FrameTable
 
 log = logging.getLogger(__name__)
@@ -155,11 +155,4 @@ def train_regressor(spec: RegSpec, train: FrameTable, val: FrameTable, budget: B
             break
     else:
         result.stopped = f"max epochs {budget.max_epochs}"
-    if bar is not None:
-        bar.close()
-    model.load_state_dict(best_state)
-    model.eval()
-    result.seconds = time.perf_counter() - t0
-    log.info("regressor %s: best val %.4f at epoch %d (%s, %.0f s)", spec.label,
-             result.best_val, result.best_epoch, result.stopped, result.seconds)
-    return result
+    return finish_training(result, model, best_state, bar, t0, f"regressor {spec.label}")
