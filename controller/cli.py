@@ -3,25 +3,27 @@
 from __future__ import annotations
 
 import argparse
-import importlib
 import logging
 import sys
 
-from controller.errors import InputError, RuntimeFailure
+from headsync.controller.commands import (
+    config_cmd,
+    corpus_cmd,
+    emulate_cmd,
+    motion_tools,
+    predict,
+    run,
+    servo_cmd,
+    sim_cmd,
+    telemetry_cmd,
+    train_cmd,
+)
+from headsync.core.errors import InputError, RuntimeFailure
 
-# Modules that add subcommands; each exposes ``register(subparsers)``.
-COMMAND_MODULES = [
-    "sim.commands",
-    "controller.commands.config_cmd",
-    "controller.commands.corpus_cmd",
-    "controller.commands.motion_tools",
-    "firmware_bridge.commands_servo",
-    "firmware_bridge.commands_emulate",
-    "controller.commands.run",
-    "controller.commands.telemetry_cmd",
-    "controller.commands.predict",
-    "controller.commands.train_cmd",
-]
+# Each module adds its subcommands with ``register(subparsers)`` and imports what its handlers
+# need only when they run, so ``headsync --help`` loads none of the pipeline.
+COMMAND_MODULES = [sim_cmd, config_cmd, corpus_cmd, motion_tools, servo_cmd, emulate_cmd, run,
+                   telemetry_cmd, predict, train_cmd]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -30,8 +32,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Speech-driven head motion for Dynamixel robot heads and a MuJoCo head.")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name in COMMAND_MODULES:
-        importlib.import_module(name).register(sub)
+    for module in COMMAND_MODULES:
+        module.register(sub)
     return parser
 
 

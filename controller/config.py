@@ -1,8 +1,10 @@
-"""The pipeline configuration (``config/default.toml``) and robot profiles (``config/robots/``).
+"""The pipeline configuration (``config/default.toml``): audio, features, models, filter,
+mapping and runtime settings.
 
 Files are merged onto the shipped defaults, so a user file needs only the keys it changes.
-Relative paths in a file are resolved against the repository root when they exist there,
-else against the file's folder.
+Relative paths in a file name shipped data (``models/...``, ``config/...``) when they exist
+there, else the user's files beside the config (:func:`headsync.core.resources.resolve_path`).
+Robot profiles have their own schema, :mod:`headsync.core.profile`.
 """
 
 from __future__ import annotations
@@ -10,17 +12,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from controller.rates import Rates
-from controller.settings import ConfigError, field, from_dict, load_toml, merge
+from headsync.core.rates import Rates
+from headsync.core.resources import default_config_path
+from headsync.core.settings import ConfigError, field, from_dict, load_toml, merge
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
-CONFIG_DIR = REPO_ROOT / "config"
-DEFAULT_CONFIG = CONFIG_DIR / "default.toml"
 FILTER_METHODS = ("ae", "mva", "gaussian", "savgol", "one_euro", "none")
 BACKENDS = ("dynamixel", "mujoco", "dry-run")
 MODES = ("paper", "low-latency")
-JOINTS = ("pan", "tilt", "roll")
-SERVO_MODELS = ("XL330-M288", "XL430-W250", "XM430-W350")
 
 
 @dataclass(frozen=True)
@@ -160,82 +158,11 @@ class PipelineConfig:
                      win_ms=self.features.win_ms, control_rate_hz=self.runtime.control_rate_hz)
 
 
-# --- robot profiles -------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class JointProfile:
-    id: int = field(range=(0, 252))
-    model: str = field(choices=SERVO_MODELS)
-    direction: int = field(1, choices=(1, -1))
-    zero_offset_rad: float = field(0.0, range=(-3.1416, 3.1416),
-                                   doc="joint angle 0 = this servo angle from its centre")
-    min_rad: float = field(-1.0, range=(-3.1416, 3.1416))
-    max_rad: float = field(1.0, range=(-3.1416, 3.1416))
-    max_velocity_rad_s: float = field(3.0, range=(0.01, 20.0))
-    profile_velocity: int = field(0, range=(0, 32767), doc="0 = unlimited, 0.229 rpm units")
-    profile_acceleration: int = field(0, range=(0, 32767), doc="0 = unlimited, 214.577 rev/min2")
-    p_gain: int = field(800, range=(0, 16383))
-    i_gain: int = field(0, range=(0, 16383))
-    d_gain: int = field(0, range=(0, 16383))
-    neutral_rad: float = field(0.0, range=(-3.1416, 3.1416))
-
-    def __post_init__(self) -> None:
-        if not self.min_rad < self.max_rad:
-            raise ValueError(f"joint limits inverted: min_rad {self.min_rad} >= "
-                             f"max_rad {self.max_rad}")
-        if not self.min_rad <= self.neutral_rad <= self.max_rad:
-            raise ValueError(f"neutral_rad {self.neutral_rad} outside "
-                             f"[{self.min_rad}, {self.max_rad}]")
-
-
-@dataclass(frozen=True)
-class RobotProfile:
-    name: str
-    port: str = "/dev/ttyUSB0"
-    baud_rate: int = field(1_000_000, choices=(9600, 57600, 115200, 1_000_000, 2_000_000,
-                                               3_000_000, 4_000_000, 4_500_000))
-    read_rate_hz: float = field(20.0, range=(0.0, 100.0))
-    watchdog_ms: int = field(100, range=(0, 2540), doc="bus watchdog; 0 = off; 20 ms units")
-    silence_timeout_ms: int = field(300, range=(20, 10000))
-    max_retries: int = field(3, range=(0, 20))
-    reply_margin_ms: float = field(8.0, range=(0.5, 500.0),
-                                   doc="wait for a status packet beyond its wire time")
-    hardware_error_policy: str = field("stop", choices=("stop", "reboot"))
-    cooldown_s: float = field(5.0, range=(0.0, 600.0))
-    shutdown: str = field("torque_off", choices=("torque_off", "hold"))
-    joints: dict[str, JointProfile] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        missing = [j for j in JOINTS if j not in self.joints]
-        extra = [j for j in self.joints if j not in JOINTS]
-        if missing or extra:
-            raise ValueError(f"joints must be exactly {', '.join(JOINTS)} "
-                             f"(missing: {missing or 'none'}, unknown: {extra or 'none'})")
-        ids = [j.id for j in self.joints.values()]
-        if len(set(ids)) != len(ids):
-            raise ValueError(f"joint ids must be distinct, got {ids}")
-        if self.watchdog_ms % 20:
-            raise ValueError(f"watchdog_ms = {self.watchdog_ms} must be a multiple of 20")
-
-    def joint(self, name: str) -> JointProfile:
-        return self.joints[name]
-
-
-def resolve_path(path: str, source: Path | None = None) -> Path:
-    """Resolve a path from a config file: absolute, repo-relative, or file-relative."""
-    p = Path(path)
-    if p.is_absolute():
-        return p
-    if (REPO_ROOT / p).exists() or source is None:
-        return REPO_ROOT / p
-    return source.parent / p
-
-
 def load_config(path: str | Path | None = None, overrides: dict | None = None) -> PipelineConfig:
     """Load the defaults, merge ``path`` and ``overrides`` onto them and validate."""
-    table = load_toml(DEFAULT_CONFIG)
-    source = str(DEFAULT_CONFIG)
+    defaults = default_config_path()
+    table = load_toml(defaults)
+    source = str(defaults)
     if path is not None:
         table = merge(table, load_toml(path))
         source = str(path)
@@ -244,13 +171,4 @@ def load_config(path: str | Path | None = None, overrides: dict | None = None) -
     return from_dict(PipelineConfig, table, source)
 
 
-def load_profile(path: str | Path) -> RobotProfile:
-    """Load a robot profile TOML (complete, not merged)."""
-    return from_dict(RobotProfile, load_toml(path), str(path))
-
-
-def is_profile_table(table: dict) -> bool:
-    return "joints" in table
-
-
-__all__ = ["ConfigError", "PipelineConfig", "RobotProfile", "load_config", "load_profile"]
+__all__ = ["ConfigError", "PipelineConfig", "load_config"]

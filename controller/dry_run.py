@@ -17,11 +17,12 @@ from typing import TYPE_CHECKING, TextIO
 
 import numpy as np
 
-from controller.driver import JOINT_ORDER, DriverStats, JointState
-from controller.errors import InputError, RuntimeFailure
+from headsync.core.errors import InputError, RuntimeFailure
+from headsync.core.head import JOINT_ORDER, DriverStats, JointState
 
 if TYPE_CHECKING:
-    from controller.config import PipelineConfig, RobotProfile
+    from headsync.controller.config import PipelineConfig
+    from headsync.core.profile import RobotProfile
 
 log = logging.getLogger(__name__)
 RECORD_HEADER = "t,event,pan,tilt,roll"

@@ -23,8 +23,8 @@ import math
 
 import numpy as np
 
-from controller.config import FeatureConfig
-from controller.rates import SAMPLE_RATE_HZ
+from headsync.controller.config import FeatureConfig
+from headsync.core.rates import SAMPLE_RATE_HZ
 
 # The log floor of the power (librosa's amin): silence gives 10*log10(1e-10) = -100 dB.
 POWER_FLOOR = 1e-10

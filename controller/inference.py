@@ -26,10 +26,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-from controller.errors import InputError, RuntimeFailure
+from headsync.core.errors import InputError, RuntimeFailure
 
 if TYPE_CHECKING:
-    from controller.config import FeatureConfig, PipelineConfig
+    from headsync.controller.config import FeatureConfig, PipelineConfig
 
 log = logging.getLogger(__name__)
 
@@ -280,7 +280,7 @@ def check_features(card: ModelCard, features: FeatureConfig, model_path: Path) -
 
 def model_paths(cfg: PipelineConfig, mode: str | None = None) -> tuple[Path, Path]:
     """The (regressor, postfilter) model files of ``mode`` (default: ``cfg.mode``)."""
-    from controller.config import resolve_path
+    from headsync.core.resources import resolve_path
 
     pair = cfg.models.for_mode(mode or cfg.mode)
     return resolve_path(pair.regressor), resolve_path(pair.postfilter)

@@ -45,8 +45,10 @@ from collections.abc import Sequence
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from controller.config import JOINTS, MappingConfig, RobotProfile
-from controller.rates import FRAME_RATE_HZ
+from headsync.controller.config import MappingConfig
+from headsync.core.joints import JOINT_ORDER
+from headsync.core.profile import RobotProfile
+from headsync.core.rates import FRAME_RATE_HZ
 
 EULER_SEQUENCE = "YXZ"  # intrinsic: pan (y), then tilt (x'), then roll (z'')
 IDLE_FADE_IN_S = 1.5   # idle sway eases in slowly: a sudden start would look like a twitch
@@ -115,8 +117,8 @@ class HeadMapper:
         self.mapping = mapping
         self.profile = profile
         self.dt = 1.0 / rate_hz
-        joints = [profile.joint(name) for name in JOINTS]
-        per_joint = [getattr(mapping, name) for name in JOINTS]
+        joints = [profile.joint(name) for name in JOINT_ORDER]
+        per_joint = [getattr(mapping, name) for name in JOINT_ORDER]
         self.gain = np.array([m.gain for m in per_joint])
         self.base = np.array([m.offset_rad + j.neutral_rad for m, j in
                               zip(per_joint, joints, strict=True)])
@@ -133,10 +135,10 @@ class HeadMapper:
         self._fade_out_step = self.dt / IDLE_FADE_OUT_S
         # (3, terms) amplitude, angular frequency per frame and phase of the idle sinusoids.
         self._idle_amp = np.array([[a * idle.amplitude_rad for a, _, _ in _IDLE_TERMS[n]]
-                                   for n in JOINTS])
+                                   for n in JOINT_ORDER])
         self._idle_omega = np.array([[2 * math.pi * self.dt / (p * idle.period_s)
-                                      for _, p, _ in _IDLE_TERMS[n]] for n in JOINTS])
-        self._idle_phase = np.array([[ph for _, _, ph in _IDLE_TERMS[n]] for n in JOINTS])
+                                      for _, p, _ in _IDLE_TERMS[n]] for n in JOINT_ORDER])
+        self._idle_phase = np.array([[ph for _, _, ph in _IDLE_TERMS[n]] for n in JOINT_ORDER])
         self.reset()
 
     def reset(self, pose: Sequence[float] | np.ndarray | None = None) -> None:

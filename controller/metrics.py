@@ -10,7 +10,7 @@ import numpy as np
 from scipy.signal import welch
 from scipy.spatial.transform import Rotation
 
-from controller.rates import FRAME_RATE_HZ
+from headsync.core.rates import FRAME_RATE_HZ
 
 
 def sparc(speed: np.ndarray, fs: float, padlevel: int = 4, fc: float = 10.0,

@@ -15,8 +15,8 @@ import numpy as np
 from scipy.signal import resample_poly
 from scipy.spatial.transform import Rotation
 
-from controller.errors import InputError
-from controller.rates import FRAME_RATE_HZ
+from headsync.core.errors import InputError
+from headsync.core.rates import FRAME_RATE_HZ
 
 log = logging.getLogger(__name__)
 MOTION_HEADER = ("time", "rx", "ry", "rz")

@@ -31,17 +31,20 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from controller.config import MODES, load_profile, resolve_path
-from controller.errors import InputError
-from controller.features import StreamingMfcc
-from controller.filters import make_filter
-from controller.inference import RegressorStage, load_regressor
-from controller.mapping import HeadMapper
-from controller.rates import FRAME_RATE_HZ, SAMPLE_RATE_HZ
+from headsync.controller.config import MODES
+from headsync.controller.features import StreamingMfcc
+from headsync.controller.filters import make_filter
+from headsync.controller.inference import RegressorStage, load_regressor
+from headsync.controller.mapping import HeadMapper
+from headsync.core.errors import InputError
+from headsync.core.profile import load_profile
+from headsync.core.rates import FRAME_RATE_HZ, SAMPLE_RATE_HZ
+from headsync.core.resources import resolve_path
 
 if TYPE_CHECKING:
-    from controller.config import PipelineConfig, RobotProfile
-    from controller.stream import Stage
+    from headsync.controller.config import PipelineConfig
+    from headsync.controller.stream import Stage
+    from headsync.core.profile import RobotProfile
 
 log = logging.getLogger(__name__)
 
@@ -397,7 +400,7 @@ def read_wav(path: str | Path) -> np.ndarray:
     Raises:
         InputError: the file is missing, truncated, not a WAV or holds no samples.
     """
-    from controller.audio import condition, load_wav
+    from headsync.controller.audio import condition, load_wav
 
     audio, _ = load_wav(path)
     samples, _ = condition(audio, name=Path(path).name)

@@ -57,15 +57,16 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from controller.driver import JOINT_ORDER
-from controller.errors import InputError, RuntimeFailure
-from controller.status import StatusLine, StatusSnapshot
-from controller.telemetry import TelemetryWriter, TickRow
+from headsync.controller.status import StatusLine, StatusSnapshot
+from headsync.controller.telemetry import TelemetryWriter, TickRow
+from headsync.core.errors import InputError, RuntimeFailure
+from headsync.core.head import JOINT_ORDER
 
 if TYPE_CHECKING:
-    from controller.config import PipelineConfig, RobotProfile
-    from controller.driver import HeadDriver
-    from controller.pipeline import Frames
+    from headsync.controller.config import PipelineConfig
+    from headsync.controller.pipeline import Frames
+    from headsync.core.head import HeadDriver
+    from headsync.core.profile import RobotProfile
 
 log = logging.getLogger(__name__)
 

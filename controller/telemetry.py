@@ -25,7 +25,7 @@ from typing import TextIO
 
 import numpy as np
 
-from controller.errors import InputError
+from headsync.core.errors import InputError
 
 log = logging.getLogger(__name__)
 MAGIC = "# headsync telemetry "

@@ -39,8 +39,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
-from controller.errors import RuntimeFailure
-from firmware_bridge.tables import Reg, Register, register
+from headsync.core.errors import RuntimeFailure
+from headsync.firmware_bridge.tables import Reg, Register, register
 
 log = logging.getLogger(__name__)
 

@@ -25,9 +25,10 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-from controller.config import JOINTS, RobotProfile
-from controller.errors import InputError
-from controller.settings import from_dict, load_toml
+from headsync.core.errors import InputError
+from headsync.core.joints import JOINT_ORDER
+from headsync.core.profile import RobotProfile
+from headsync.core.settings import from_dict, load_toml
 
 CALIBRATED_KEYS = ("zero_offset_rad", "min_rad", "max_rad", "neutral_rad")
 DEFAULT_MIN_SPAN_RAD = math.radians(10.0)
@@ -69,7 +70,7 @@ def compute_calibration(profile: RobotProfile, neutral: dict[str, float],
             names the joint and the values.
     """
     out = {}
-    for name in JOINTS:
+    for name in JOINT_ORDER:
         d = profile.joint(name).direction
         r0, lo, hi = neutral[name], lows[name], highs[name]
         if not lo < hi:

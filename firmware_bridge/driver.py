@@ -40,12 +40,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.driver import JOINT_ORDER, DriverStats, JointState
-from controller.errors import InputError, RuntimeFailure
-from firmware_bridge import tables
-from firmware_bridge.bus import ALERT_BIT, PORT_ERRORS, BusError, DynamixelBus
-from firmware_bridge.safety import SafetyEnvelope
-from firmware_bridge.tables import HardwareError, Reg
+from headsync.core.errors import InputError, RuntimeFailure
+from headsync.core.head import JOINT_ORDER, DriverStats, JointState
+from headsync.core.safety import SafetyEnvelope
+from headsync.firmware_bridge import tables
+from headsync.firmware_bridge.bus import ALERT_BIT, PORT_ERRORS, BusError, DynamixelBus
+from headsync.firmware_bridge.tables import HardwareError, Reg
 
 log = logging.getLogger(__name__)
 

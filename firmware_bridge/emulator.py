@@ -39,8 +39,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
-from firmware_bridge.physics import ServoPhysics
-from firmware_bridge.protocol import (
+from headsync.firmware_bridge.physics import ServoPhysics
+from headsync.firmware_bridge.protocol import (
     ALERT_BIT,
     BROADCAST_ID,
     ErrorCode,
@@ -50,7 +50,7 @@ from firmware_bridge.protocol import (
     build_status,
     crc16,
 )
-from firmware_bridge.tables import (
+from headsync.firmware_bridge.tables import (
     CENTRE_TICK,
     RAD_PER_TICK,
     RAD_S2_PER_ACCELERATION_UNIT,
@@ -64,7 +64,7 @@ from firmware_bridge.tables import (
 )
 
 if TYPE_CHECKING:
-    from controller.config import RobotProfile
+    from headsync.core.profile import RobotProfile
 
 log = logging.getLogger(__name__)
 
@@ -317,7 +317,7 @@ class Emulator:
     """The servos of one bus. Not thread-safe: the virtual bus serialises calls with a lock.
 
     Args:
-        profile: robot profile; its joints give the servos (ID, model) in JOINTS order and
+        profile: robot profile; its joints give the servos (ID, model) in JOINT_ORDER order and
             its baud rate is the servos' initial Baud Rate.
         physics: motion model, indexed like the profile's joints.
         clock: time source (seconds); the bus passes explicit times, this is the default.
@@ -328,7 +328,7 @@ class Emulator:
     def __init__(self, profile: RobotProfile, physics: ServoPhysics,
                  clock: Callable[[], float] = time.monotonic, reboot_s: float = 0.05,
                  overload_s: float = 0.5) -> None:
-        from controller.config import JOINTS
+        from headsync.core.joints import JOINT_ORDER
 
         self.profile = profile
         self.physics = physics
@@ -337,7 +337,7 @@ class Emulator:
         self.overload_s = overload_s
         self.servos: list[VirtualServo] = []
         now = clock()
-        for index, name in enumerate(JOINTS):
+        for index, name in enumerate(JOINT_ORDER):
             j = profile.joint(name)
             s = VirtualServo(j.model, j.id, index, profile.baud_rate)
             s.last_rx = now

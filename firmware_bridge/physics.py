@@ -5,7 +5,7 @@ The interface (:class:`ServoPhysics`)
 The emulator (``firmware_bridge.emulator``) owns the register files and the servo firmware's
 behaviour (drive mode, homing offset, limits, watchdog, faults); a physics object owns only
 motion. It is constructed with the robot profile, ``cls(profile)``, and knows the servos by
-*index*: 0, 1, 2 = the profile's joints in the order ``controller.config.JOINTS``
+*index*: 0, 1, 2 = the profile's joints in the order ``controller.config.JOINT_ORDER``
 (pan, tilt, roll).
 
 Angles are **servo shaft angles** in radians from the servo's centre (tick 2048), in the
@@ -31,27 +31,20 @@ Methods (all called from the emulator's single thread; no locking needed inside)
 Optional: ``place(index, rad)`` puts a limp shaft at ``rad`` at rest (moved by hand), used by
 :meth:`firmware_bridge.virtual_bus.VirtualBus.set_position`.
 
-``load_physics("simple" | "mujoco" | "package.module:Class", profile)`` builds one.
-"mujoco" is ``sim.servo_physics:MujocoServoPhysics`` (the sim issue).
+:class:`SimpleServoPhysics` is the built-in one. The MuJoCo head
+(``headsync.sim.servo_physics.MujocoServoPhysics``) implements the same interface; the command
+line plugs it in (``headsync emulate --physics mujoco``), as this layer knows nothing of sim.
 """
 
 from __future__ import annotations
 
-import importlib
 import math
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
-from controller.errors import InputError
-from firmware_bridge.tables import model_info
+from headsync.firmware_bridge.tables import model_info
 
 if TYPE_CHECKING:
-    from controller.config import RobotProfile
-
-PHYSICS = {
-    "simple": "firmware_bridge.physics:SimpleServoPhysics",
-    "mujoco": "sim.servo_physics:MujocoServoPhysics",
-}
-
+    from headsync.core.profile import RobotProfile
 
 @runtime_checkable
 class ServoPhysics(Protocol):
@@ -70,18 +63,18 @@ class ServoPhysics(Protocol):
 
 
 def joint_servo_models(profile: RobotProfile) -> list[str]:
-    """Servo model of each physics index (profile joints in JOINTS order)."""
-    from controller.config import JOINTS
+    """Servo model of each physics index (profile joints in JOINT_ORDER order)."""
+    from headsync.core.joints import JOINT_ORDER
 
-    return [profile.joint(name).model for name in JOINTS]
+    return [profile.joint(name).model for name in JOINT_ORDER]
 
 
 def initial_shaft_angles(profile: RobotProfile) -> list[float]:
     """Shaft angles of the head resting at its neutral pose (where a powered-up head sits)."""
-    from controller.config import JOINTS
+    from headsync.core.joints import JOINT_ORDER
 
     out = []
-    for name in JOINTS:
+    for name in JOINT_ORDER:
         j = profile.joint(name)
         out.append(j.zero_offset_rad + j.direction * j.neutral_rad)
     return out
@@ -199,24 +192,3 @@ class SimpleServoPhysics:
         if self._torque[index]:
             load = max(-1.0, min(1.0, self._acc[index] / self._amax[index]))
         return self._pos[index], self._vel[index], load
-
-
-def load_physics(name: str, profile: RobotProfile) -> ServoPhysics:
-    """Build the physics named ``name`` ("simple", "mujoco" or "module:Class") for ``profile``.
-
-    Raises:
-        InputError: unknown name, or its module cannot be imported.
-    """
-    target = PHYSICS.get(name, name)
-    if ":" not in target:
-        raise InputError(f"unknown physics {name!r}; choose one of {', '.join(PHYSICS)} "
-                         "or give module:Class")
-    module_name, cls_name = target.split(":", 1)
-    try:
-        cls = getattr(importlib.import_module(module_name), cls_name)
-    except (ImportError, AttributeError) as exc:
-        raise InputError(f"physics {name!r} ({target}) is not available: {exc}") from exc
-    physics = cls(profile)
-    if not isinstance(physics, ServoPhysics):
-        raise InputError(f"physics {target} does not implement ServoPhysics")
-    return physics

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from enum import IntFlag, StrEnum
 from pathlib import Path
 
-from controller.errors import InputError
+from headsync.core.errors import InputError
 
 TABLE_DIR = Path(__file__).resolve().parent / "control_tables"
 

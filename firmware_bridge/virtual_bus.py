@@ -48,14 +48,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from controller.errors import InputError, RuntimeFailure
-from firmware_bridge.emulator import Emulator, Outcome, VirtualServo
-from firmware_bridge.physics import ServoPhysics, load_physics
-from firmware_bridge.protocol import ErrorCode, Packet, StreamParser, wire_time_s
-from firmware_bridge.tables import HardwareError
+from headsync.core.errors import InputError, RuntimeFailure
+from headsync.firmware_bridge.emulator import Emulator, Outcome, VirtualServo
+from headsync.firmware_bridge.physics import ServoPhysics, SimpleServoPhysics
+from headsync.firmware_bridge.protocol import ErrorCode, Packet, StreamParser, wire_time_s
+from headsync.firmware_bridge.tables import HardwareError
 
 if TYPE_CHECKING:
-    from controller.config import RobotProfile
+    from headsync.core.profile import RobotProfile
 
 log = logging.getLogger(__name__)
 
@@ -75,13 +75,6 @@ _TCGETS2 = 0x802C542A  # Linux ioctl: struct termios2 with the numeric c_ispeed/
 _switch_lock = threading.Lock()
 _switch_users = 0
 _switch_saved = 0.005
-
-
-def default_profile() -> RobotProfile:
-    """The profile named by the default pipeline config (config/default.toml)."""
-    from controller.config import load_config, load_profile, resolve_path
-
-    return load_profile(resolve_path(load_config().runtime.profile))
 
 
 @dataclass
@@ -111,8 +104,8 @@ class VirtualBus:
     """Emulated servos behind a pseudo-terminal, served from a background thread.
 
     Args:
-        profile: robot profile (object or TOML path); default: the default head profile.
-        physics: "simple", "mujoco", "module:Class", or a ServoPhysics instance.
+        profile: robot profile (object or TOML path).
+        physics: the servos' motion; default :class:`SimpleServoPhysics` of the profile.
         link: optional symlink to create to the pty (replaced if it is a stale symlink).
         seed: random seed for the probabilistic faults.
         timed: pace replies like a real bus (False answers as fast as possible).
@@ -125,21 +118,19 @@ class VirtualBus:
         reboot_s / overload_s: passed to the :class:`Emulator`.
     """
 
-    def __init__(self, profile: RobotProfile | str | Path | None = None,
-                 physics: str | ServoPhysics = "simple", link: str | Path | None = None,
+    def __init__(self, profile: RobotProfile | str | Path,
+                 physics: ServoPhysics | None = None, link: str | Path | None = None,
                  seed: int = 0, timed: bool = True, honour_host_baud: bool = True,
                  tick_s: float = 0.005, switch_interval_s: float | None = 5e-5,
                  reboot_s: float = 0.05, overload_s: float = 0.5, realtime: bool = True,
                  freeze_gc: bool = True) -> None:
-        if profile is None:
-            profile = default_profile()
-        elif isinstance(profile, (str, Path)):
-            from controller.config import load_profile
+        if isinstance(profile, (str, Path)):
+            from headsync.core.profile import load_profile
 
             profile = load_profile(profile)
         self.profile: RobotProfile = profile
-        self.physics: ServoPhysics = (load_physics(physics, profile)
-                                      if isinstance(physics, str) else physics)
+        self.physics: ServoPhysics = (SimpleServoPhysics(profile) if physics is None
+                                      else physics)
         self.emulator = Emulator(profile, self.physics, reboot_s=reboot_s,
                                  overload_s=overload_s)
         self.link = Path(link) if link is not None else None
@@ -546,7 +537,7 @@ class VirtualBus:
 
 
 def _inst_name(pk: Packet) -> str:
-    from firmware_bridge.protocol import Instruction
+    from headsync.firmware_bridge.protocol import Instruction
 
     try:
         return Instruction(pk.instruction).name

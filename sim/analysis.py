@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from controller.driver import JOINT_ORDER
+from headsync.core.head import JOINT_ORDER
 
 
 def xcorr_lag_s(reference: np.ndarray, delayed: np.ndarray, fs: float,

@@ -20,12 +20,13 @@ from typing import TYPE_CHECKING
 import mujoco
 import numpy as np
 
-from controller.driver import JOINT_ORDER, DriverStats, JointState
-from controller.errors import RuntimeFailure
-from sim.head_model import joint_ids, load_model, servo_spec
+from headsync.core.errors import RuntimeFailure
+from headsync.core.head import JOINT_ORDER, DriverStats, JointState
+from headsync.sim.head_model import joint_ids, load_model, servo_spec
 
 if TYPE_CHECKING:
-    from controller.config import PipelineConfig, RobotProfile
+    from headsync.controller.config import PipelineConfig
+    from headsync.core.profile import RobotProfile
 
 log = logging.getLogger(__name__)
 BUS_DELAY_TICKS = 1

@@ -18,12 +18,12 @@ from typing import TYPE_CHECKING
 
 import mujoco
 
-from controller.config import JOINTS
-from controller.errors import InputError
-from controller.rates import PHYSICS_TIMESTEP_S, Rates
+from headsync.core.errors import InputError
+from headsync.core.joints import JOINT_ORDER
+from headsync.core.rates import PHYSICS_TIMESTEP_S, Rates
 
 if TYPE_CHECKING:
-    from controller.config import RobotProfile
+    from headsync.core.profile import RobotProfile
 
 MODEL_DIR = Path(__file__).resolve().parent / "model"
 HEAD_XML = MODEL_DIR / "head.xml"
@@ -99,7 +99,7 @@ def head_xml_for_profile(profile: RobotProfile | None) -> str:
     root = tree.getroot()
     joints = {j.get("name"): j for j in root.iter("joint")}
     actuators = {a.get("name"): a for a in root.iter("position")}
-    for name in JOINTS:
+    for name in JOINT_ORDER:
         jp = profile.joint(name)
         servo_spec(jp.model)  # refuse an unknown model with a clear message
         rng = f"{jp.min_rad:.6g} {jp.max_rad:.6g}"
@@ -112,7 +112,7 @@ def head_xml_for_profile(profile: RobotProfile | None) -> str:
         act.set("kv", f"{d_gain_to_kv(jp.d_gain, jp.model):.6g}")
     key = root.find("keyframe/key")
     if key is not None:
-        neutral = " ".join(f"{profile.joint(n).neutral_rad:.6g}" for n in JOINTS)
+        neutral = " ".join(f"{profile.joint(n).neutral_rad:.6g}" for n in JOINT_ORDER)
         key.set("qpos", neutral)
         key.set("ctrl", neutral)
     return ET.tostring(root, encoding="unicode")
@@ -137,7 +137,7 @@ def load_model(profile: RobotProfile | None = None, scene: Path = SCENE_XML) -> 
 def joint_ids(model: mujoco.MjModel) -> tuple[list[int], list[int], list[int]]:
     """qpos addresses, dof addresses and actuator ids of pan, tilt, roll."""
     qadr, dadr, act = [], [], []
-    for name in JOINTS:
+    for name in JOINT_ORDER:
         j = model.joint(name)
         qadr.append(int(j.qposadr[0]))
         dadr.append(int(j.dofadr[0]))

@@ -26,15 +26,16 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from controller.driver import JOINT_ORDER
-from controller.errors import InputError, RuntimeFailure
-from controller.rates import FRAME_RATE_HZ, SAMPLE_RATE_HZ
-from sim.analysis import joint_speed, tracking_report
+from headsync.core.errors import InputError, RuntimeFailure
+from headsync.core.head import JOINT_ORDER
+from headsync.core.rates import FRAME_RATE_HZ, SAMPLE_RATE_HZ
+from headsync.sim.analysis import joint_speed, tracking_report
 
 if TYPE_CHECKING:
     from collections.abc import Iterator
 
-    from controller.config import PipelineConfig, RobotProfile
+    from headsync.controller.config import PipelineConfig
+    from headsync.core.profile import RobotProfile
 
 log = logging.getLogger(__name__)
 DEFAULT_FPS = 50          # divides the 100 Hz control rate: every video frame is a tick
@@ -87,7 +88,7 @@ class PlaybackResult:
 def targets_from_audio(audio: np.ndarray, config: PipelineConfig, profile: RobotProfile,
                        filter_name: str | None, mode: str | None) -> dict:
     """Run the streaming pipeline over ``audio``; targets, motion and the latency accounting."""
-    from controller.pipeline import build_pipeline
+    from headsync.controller.pipeline import build_pipeline
 
     pipeline = build_pipeline(config, mode, filter_method=filter_name, profile=profile)
     frames = pipeline.run(audio)
@@ -103,8 +104,8 @@ def targets_from_audio(audio: np.ndarray, config: PipelineConfig, profile: Robot
 def targets_from_motion(motion: np.ndarray, config: PipelineConfig, profile: RobotProfile,
                         filter_name: str | None, mode: str | None) -> dict:
     """Filter (optionally) and map recorded head motion (n, 3 rotation vectors) to targets."""
-    from controller.filters import make_filter
-    from controller.mapping import HeadMapper
+    from headsync.controller.filters import make_filter
+    from headsync.controller.mapping import HeadMapper
 
     filtered = np.asarray(motion, dtype=float)
     lookahead = 0.0
@@ -125,7 +126,7 @@ def simulate(targets: np.ndarray, profile: RobotProfile, config: PipelineConfig
     Returns:
         (positions (n, 3) at the start of each tick, writes, rejected targets).
     """
-    from sim.backend import MujocoHead
+    from headsync.sim.backend import MujocoHead
 
     targets = np.asarray(targets, dtype=float)
     head = MujocoHead(profile, config, initial_pose=targets[0] if len(targets) else None)
@@ -156,7 +157,7 @@ def run_head(label: str, source: dict, profile: RobotProfile, config: PipelineCo
 def windowed_sparc(speed: np.ndarray, fs: float, window_s: float = SPARC_WINDOW_S) -> float:
     """Mean SPARC over consecutive windows of ``window_s`` (a last short window is kept if at
     least half as long): SPARC is only comparable on segments of equal length."""
-    from controller.metrics import sparc
+    from headsync.controller.metrics import sparc
 
     speed = np.asarray(speed, dtype=float)
     w = round(window_s * fs)
@@ -169,8 +170,8 @@ def windowed_sparc(speed: np.ndarray, fs: float, window_s: float = SPARC_WINDOW_
 
 def head_metrics(run: HeadRun, profile: RobotProfile, fs: float = FRAME_RATE_HZ) -> dict:
     """SPARC, tracking and latency numbers of one head run."""
-    from controller.mapping import joints_to_rotvec
-    from controller.metrics import angular_speed, sparc
+    from headsync.controller.mapping import joints_to_rotvec
+    from headsync.controller.metrics import angular_speed, sparc
 
     lower = np.array([profile.joint(n).min_rad for n in JOINT_ORDER])
     upper = np.array([profile.joint(n).max_rad for n in JOINT_ORDER])
@@ -285,8 +286,8 @@ def write_plot(path: Path, runs: list[HeadRun], audio: np.ndarray | None,
 def video_frames(runs: list[HeadRun], profile: RobotProfile, n_frames: int, fps: float,
                  width: int, height: int, camera: str, progress: bool) -> Iterator[np.ndarray]:
     """Yield the (height, width * len(runs), 3) frames of the video, one head per tile."""
-    from sim.head_model import joint_ids, load_model
-    from sim.render import HeadRenderer, tile
+    from headsync.sim.head_model import joint_ids, load_model
+    from headsync.sim.render import HeadRenderer, tile
 
     renderers = []
     try:
@@ -380,7 +381,7 @@ def playback(input_path: str | Path, config: PipelineConfig, profile: RobotProfi
     audio = None
     runs: list[HeadRun] = []
     if suffix == ".wav":
-        from controller.pipeline import read_wav
+        from headsync.controller.pipeline import read_wav
 
         audio = read_wav(path)
         for name in filters:
@@ -388,7 +389,7 @@ def playback(input_path: str | Path, config: PipelineConfig, profile: RobotProfi
             runs.append(run_head(name or config.filter.method, source, profile, config))
         duration = len(audio) / SAMPLE_RATE_HZ
     else:
-        from controller.motion_io import read_motion_csv
+        from headsync.controller.motion_io import read_motion_csv
 
         motion = read_motion_csv(path)
         if len(motion) < 2:
@@ -413,7 +414,7 @@ def playback(input_path: str | Path, config: PipelineConfig, profile: RobotProfi
         files["video"] = write_video(out / "sim.mp4", frames, (width * len(runs), height), fps,
                                      path if audio is not None else None)
         timings["video_s"] = time.perf_counter() - t2
-        import sim
+        from headsync import sim
 
         metrics["video"] = {"fps": fps, "frames": n_frames, "width": width * len(runs),
                             "height": height, "duration_s": n_frames / fps,

@@ -1,6 +1,6 @@
 """Offscreen rendering of the head: frames from the scene cameras, labelled side-by-side tiles.
 
-Headless by default: the GL backend is chosen by :mod:`sim` when the package is imported
+Headless by default: the GL backend is chosen by :mod:`headsync.sim` when the package is imported
 (EGL, else OSMesa). The scene sets a 1024 shadow map and no MSAA, which keeps 640 x 480 well
 above real time on a CPU renderer.
 """
@@ -9,12 +9,11 @@ from __future__ import annotations
 
 import logging
 
-import sim
-
-import mujoco  # isort: skip
+import mujoco  # isort: skip  (after headsync.sim, the parent package, chose the GL backend)
 import numpy as np
 
-from controller.errors import RuntimeFailure
+from headsync import sim
+from headsync.core.errors import RuntimeFailure
 
 log = logging.getLogger(__name__)
 CAMERAS = ("front", "three_quarter")

@@ -20,18 +20,18 @@ from typing import TYPE_CHECKING
 import mujoco
 import numpy as np
 
-from controller.config import JOINTS
-from sim.head_model import joint_ids, load_model, servo_spec
+from headsync.core.joints import JOINT_ORDER
+from headsync.sim.head_model import joint_ids, load_model, servo_spec
 
 if TYPE_CHECKING:
-    from controller.config import RobotProfile
+    from headsync.core.profile import RobotProfile
 
 
 class MujocoServoPhysics:
     """The servos of one bus, moved by the MuJoCo head (see module docstring).
 
     Args:
-        profile: robot profile; servo index i is joint ``JOINTS[i]`` (pan, tilt, roll).
+        profile: robot profile; servo index i is joint ``JOINT_ORDER[i]`` (pan, tilt, roll).
         initial: initial shaft angles; default = the profile's neutral pose.
         record: keep the joint angles of every 2 ms physics step with its time on the
             ``time.monotonic`` clock (the bus advances physics to "now" on every packet, so
@@ -44,14 +44,14 @@ class MujocoServoPhysics:
         self.model = load_model(profile)
         self.data = mujoco.MjData(self.model)
         self._qadr, self._dadr, self._act = joint_ids(self.model)
-        joints = [profile.joint(n) for n in JOINTS]
+        joints = [profile.joint(n) for n in JOINT_ORDER]
         self._dir = np.array([float(j.direction) for j in joints])
         self._zero = np.array([j.zero_offset_rad for j in joints])
         self._stall = np.array([servo_spec(j.model).stall_torque_nm for j in joints])
         self._gain = self.model.actuator_gainprm[self._act, 0].copy()
         self._bias = self.model.actuator_biasprm[self._act, :3].copy()
         self._h = float(self.model.opt.timestep)
-        n = len(JOINTS)
+        n = len(JOINT_ORDER)
         if initial is None:
             shaft = [j.zero_offset_rad + j.direction * j.neutral_rad for j in joints]
         else:

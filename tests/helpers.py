@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
+
+# The checkout the tests run in: they read the shipped files where a user of the repo would.
+REPO_ROOT = Path(__file__).resolve().parent.parent
+CONFIG_DIR = REPO_ROOT / "config"
 
 
 def head_motion(seconds: float = 10.0, fs: float = 100.0, seed: int = 0) -> np.ndarray:

@@ -55,7 +55,7 @@ def write_regressor(folder: Path, name: str = "regressor", *, n_mfcc: int = 13, 
                     future: int = 2, hidden: int = 32, seed: int = 0,
                     features: dict | None = None):
     """A regressor ONNX + card; returns (onnx path, torch module, card dict)."""
-    from controller.config import FeatureConfig
+    from headsync.controller.config import FeatureConfig
 
     folder.mkdir(parents=True, exist_ok=True)
     width = (past + 1 + future) * n_mfcc

@@ -9,8 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller.config import REPO_ROOT, load_config, load_profile, resolve_path
-from controller.driver import JOINT_ORDER
+from headsync.controller.config import load_config
+from headsync.core.head import JOINT_ORDER
+from headsync.core.profile import load_profile
+from headsync.core.resources import resolve_path
+from tests.helpers import REPO_ROOT
 
 XL430_PROFILE = REPO_ROOT / "config/robots/xl430_head.toml"
 RECORDED_MOTION = Path(__file__).resolve().parent / "data" / "sim_recorded_motion.csv"

@@ -11,11 +11,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from controller.audio.base import AudioBlock, AudioSource, ConditionedSource, SourceStats
-from controller.audio.conditioning import InputConditioner, condition
-from controller.audio.wav import WavInfo, WavSource, load_wav
-from controller.config import AudioConfig
-from controller.errors import InputError
+from headsync.controller.audio.base import AudioBlock, AudioSource, ConditionedSource, SourceStats
+from headsync.controller.audio.conditioning import InputConditioner, condition
+from headsync.controller.audio.wav import WavInfo, WavSource, load_wav
+from headsync.controller.config import AudioConfig
+from headsync.core.errors import InputError
 
 
 def open_input(spec: str, cfg: AudioConfig | None = None, realtime: bool = True,
@@ -34,11 +34,11 @@ def open_input(spec: str, cfg: AudioConfig | None = None, realtime: bool = True,
     """
     cfg = cfg or AudioConfig()
     if spec == "mic":
-        from controller.audio.mic import MicSource
+        from headsync.controller.audio.mic import MicSource
 
         return MicSource(cfg.device, block_ms=cfg.block_ms, queue_blocks=cfg.queue_blocks)
     if spec.startswith("tts:"):
-        from controller.audio.tts import TtsSource
+        from headsync.controller.audio.tts import TtsSource
 
         return TtsSource(spec[4:], voice=voice, realtime=realtime, block_ms=cfg.block_ms)
     path = Path(spec)

@@ -17,8 +17,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from controller.audio.conditioning import InputConditioner
-from controller.rates import SAMPLE_RATE_HZ
+from headsync.controller.audio.conditioning import InputConditioner
+from headsync.core.rates import SAMPLE_RATE_HZ
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,7 @@ import time
 import numpy as np
 from scipy.signal import lfilter
 
-from controller.rates import SAMPLE_RATE_HZ
+from headsync.core.rates import SAMPLE_RATE_HZ
 
 log = logging.getLogger(__name__)
 

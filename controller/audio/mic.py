@@ -40,10 +40,10 @@ from typing import Any
 
 import numpy as np
 
-from controller.audio.base import AudioBlock, ConditionedSource
-from controller.audio.resample import StreamingResampler
-from controller.errors import InputError, RuntimeFailure
-from controller.rates import SAMPLE_RATE_HZ
+from headsync.controller.audio.base import AudioBlock, ConditionedSource
+from headsync.controller.audio.resample import StreamingResampler
+from headsync.core.errors import InputError, RuntimeFailure
+from headsync.core.rates import SAMPLE_RATE_HZ
 
 log = logging.getLogger(__name__)
 

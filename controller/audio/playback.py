@@ -22,11 +22,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.audio.base import AudioBlock
-from controller.audio.mic import MAX_ADC_AGE_S, import_sounddevice, resolve_device
-from controller.audio.resample import StreamingResampler
-from controller.errors import RuntimeFailure
-from controller.rates import SAMPLE_RATE_HZ
+from headsync.controller.audio.base import AudioBlock
+from headsync.controller.audio.mic import MAX_ADC_AGE_S, import_sounddevice, resolve_device
+from headsync.controller.audio.resample import StreamingResampler
+from headsync.core.errors import RuntimeFailure
+from headsync.core.rates import SAMPLE_RATE_HZ
 
 log = logging.getLogger(__name__)
 

@@ -8,8 +8,8 @@ import subprocess
 import tempfile
 from pathlib import Path
 
-from controller.audio.wav import WavSource
-from controller.errors import InputError, RuntimeFailure
+from headsync.controller.audio.wav import WavSource
+from headsync.core.errors import InputError, RuntimeFailure
 
 log = logging.getLogger(__name__)
 

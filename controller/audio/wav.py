@@ -20,10 +20,10 @@ from pathlib import Path
 import numpy as np
 from scipy.io import wavfile
 
-from controller.audio.base import AudioBlock, ConditionedSource
-from controller.audio.resample import resample
-from controller.errors import InputError
-from controller.rates import SAMPLE_RATE_HZ
+from headsync.controller.audio.base import AudioBlock, ConditionedSource
+from headsync.controller.audio.resample import resample
+from headsync.core.errors import InputError
+from headsync.core.rates import SAMPLE_RATE_HZ
 
 log = logging.getLogger(__name__)
 

@@ -16,8 +16,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_check(args: argparse.Namespace) -> int:
-    from controller.config import is_profile_table, load_config, load_profile, resolve_path
-    from controller.settings import load_toml, to_dict
+    from headsync.controller.config import load_config
+    from headsync.core.profile import is_profile_table, load_profile
+    from headsync.core.resources import resolve_path
+    from headsync.core.settings import load_toml, to_dict
 
     table = load_toml(args.file)
     if is_profile_table(table):

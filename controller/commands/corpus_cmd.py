@@ -40,7 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_synth(args: argparse.Namespace) -> int:
-    from models.corpus.generate import generate_corpus
+    from headsync.models.corpus.generate import generate_corpus
 
     tty = sys.stderr.isatty()
 
@@ -62,7 +62,7 @@ def run_synth(args: argparse.Namespace) -> int:
 
 
 def run_stats(args: argparse.Namespace) -> int:
-    from models.corpus.calibrate import (
+    from headsync.models.corpus.calibrate import (
         REFERENCE_PATH,
         compare_to_reference,
         format_comparison_markdown,
@@ -78,7 +78,7 @@ def run_stats(args: argparse.Namespace) -> int:
 
 
 def run_sample(args: argparse.Namespace) -> int:
-    from models.corpus.generate import write_sample
+    from headsync.models.corpus.generate import write_sample
 
     duration = write_sample(args.out, seed=args.seed)
     print(f"{args.out}: {duration:.1f} s of speech")

@@ -10,7 +10,7 @@ log = logging.getLogger(__name__)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from controller.config import FILTER_METHODS
+    from headsync.controller.config import FILTER_METHODS
 
     p = sub.add_parser("filter", help="filter a motion CSV, or match baselines' >5 Hz power",
                        description="Filter a motion CSV (time,rx,ry,rz) with one of the "
@@ -70,15 +70,15 @@ def _filter_overrides(args: argparse.Namespace) -> dict:
 
 
 def run_filter(args: argparse.Namespace) -> int:
-    from controller.config import load_config
-    from controller.errors import InputError
-    from controller.filters import make_filter
-    from controller.motion_io import read_motion_csv, write_motion_csv
+    from headsync.controller.config import load_config
+    from headsync.controller.filters import make_filter
+    from headsync.controller.motion_io import read_motion_csv, write_motion_csv
+    from headsync.core.errors import InputError
 
     motion = read_motion_csv(args.input)
     if args.match_hf_of:
-        from controller.filters.matching import match_hf_share
-        from controller.metrics import hf_power_share
+        from headsync.controller.filters.matching import match_hf_share
+        from headsync.controller.metrics import hf_power_share
 
         target = hf_power_share(read_motion_csv(args.match_hf_of))
         m = match_hf_share(motion, target)
@@ -102,9 +102,9 @@ def run_filter(args: argparse.Namespace) -> int:
 
 
 def run_noise(args: argparse.Namespace) -> int:
-    from controller.errors import InputError
-    from controller.motion_io import read_motion_csv, write_motion_csv
-    from controller.noise import add_noise
+    from headsync.controller.motion_io import read_motion_csv, write_motion_csv
+    from headsync.controller.noise import add_noise
+    from headsync.core.errors import InputError
 
     motion = read_motion_csv(args.input)
     params = ({"rate": args.rate, "window": args.window} if args.kind == "dropout"
@@ -118,10 +118,10 @@ def run_noise(args: argparse.Namespace) -> int:
 
 
 def run_evaluate(args: argparse.Namespace) -> int:
-    from controller.errors import InputError
-    from controller.metrics import evaluate
-    from controller.motion_io import read_motion_csv, read_vad_csv
-    from controller.rates import FRAME_RATE_HZ
+    from headsync.controller.metrics import evaluate
+    from headsync.controller.motion_io import read_motion_csv, read_vad_csv
+    from headsync.core.errors import InputError
+    from headsync.core.rates import FRAME_RATE_HZ
 
     ref = read_motion_csv(args.reference)
     pred = read_motion_csv(args.prediction)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 
-from controller.config import FILTER_METHODS, MODES
+from headsync.controller.config import FILTER_METHODS, MODES
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -48,10 +48,10 @@ def write_joints_csv(path: str, joints, fs: float) -> None:
 def run_predict(args: argparse.Namespace) -> int:
     import time
 
-    from controller.config import load_config
-    from controller.motion_io import write_motion_csv
-    from controller.pipeline import build_pipeline, read_wav
-    from controller.rates import FRAME_RATE_HZ, SAMPLE_RATE_HZ
+    from headsync.controller.config import load_config
+    from headsync.controller.motion_io import write_motion_csv
+    from headsync.controller.pipeline import build_pipeline, read_wav
+    from headsync.core.rates import FRAME_RATE_HZ, SAMPLE_RATE_HZ
 
     cfg = load_config(args.config)
     audio = read_wav(args.audio)

@@ -70,8 +70,8 @@ def open_input(spec: str, config, realtime: bool = True):
         InputError: a missing or unreadable WAV file, empty TTS text, an unknown device.
         RuntimeFailure: PortAudio or espeak-ng missing.
     """
-    from controller.audio import open_input as open_audio
-    from controller.errors import InputError
+    from headsync.controller.audio import open_input as open_audio
+    from headsync.core.errors import InputError
 
     if spec.startswith("tts:") and not spec[4:].strip():
         raise InputError('--input tts: needs text, e.g. --input tts:"hello there"')
@@ -81,12 +81,14 @@ def open_input(spec: str, config, realtime: bool = True):
 def run(args: argparse.Namespace) -> int:
     import json
 
-    from controller.config import load_config, load_profile, resolve_path
-    from controller.driver import make_driver
-    from controller.errors import InputError
-    from controller.pipeline import build_pipeline
-    from controller.runtime import Runtime
-    from controller.status import StatusLine
+    from headsync.controller.commands.backends import make_driver
+    from headsync.controller.config import load_config
+    from headsync.controller.pipeline import build_pipeline
+    from headsync.controller.runtime import Runtime
+    from headsync.controller.status import StatusLine
+    from headsync.core.errors import InputError
+    from headsync.core.profile import load_profile
+    from headsync.core.resources import resolve_path
 
     if args.duration is not None and not args.duration > 0:
         raise InputError(f"--duration {args.duration}: must be > 0 seconds")
@@ -99,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
     player = None
     try:
         if args.play_audio:
-            from controller.audio.playback import DelayedPlayer
+            from headsync.controller.audio.playback import DelayedPlayer
 
             # The delay is the runtime's presentation delay, known once the runtime exists.
             player = DelayedPlayer(delay_s=0.0, block_ms=config.audio.block_ms)

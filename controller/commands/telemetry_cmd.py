@@ -20,8 +20,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_plot(args: argparse.Namespace) -> int:
-    from controller.errors import InputError
-    from controller.telemetry import read_telemetry
+    from headsync.controller.telemetry import read_telemetry
+    from headsync.core.errors import InputError
 
     tel = read_telemetry(args.file)
     if len(tel) == 0:
@@ -40,7 +40,7 @@ def plot_telemetry(tel, out: Path) -> None:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from controller.errors import InputError
+    from headsync.core.errors import InputError
 
     t = tel["t"] - tel["t"][0]
     phase = tel["phase"]

@@ -62,7 +62,7 @@ def _default_corpus(out: Path, quick: bool) -> Path:
 
 
 def _synth(corpus: Path, minutes: float, speakers: int, seed: int, progress: bool) -> dict:
-    from models.corpus.generate import generate_corpus
+    from headsync.models.corpus.generate import generate_corpus
 
     bar = None
     if progress:
@@ -85,8 +85,8 @@ def _synth(corpus: Path, minutes: float, speakers: int, seed: int, progress: boo
 
 
 def run_train(args: argparse.Namespace) -> int:
-    from controller.errors import InputError
-    from models.training.train import Plan, load_dataset, run_training
+    from headsync.core.errors import InputError
+    from headsync.models.training.train import Plan, load_dataset, run_training
 
     t0 = time.perf_counter()
     out = Path(args.out)
@@ -115,7 +115,7 @@ def run_train(args: argparse.Namespace) -> int:
     summary = run_training(ds, out, plan, progress=progress)
     study_s = eval_s = 0.0
     if not args.quick and not args.no_study:
-        from models.training.study import run_study
+        from headsync.models.training.study import run_study
 
         ts = time.perf_counter()
         study = run_study(ds, seed=args.seed, threads=args.threads, progress=progress)
@@ -133,8 +133,8 @@ def run_train(args: argparse.Namespace) -> int:
 
 
 def _evaluate_and_report(out: Path, ds, corpus: str, command: str) -> Path:
-    from models.training.evaluate import evaluate_models
-    from models.training.report import write_report
+    from headsync.models.training.evaluate import evaluate_models
+    from headsync.models.training.report import write_report
 
     results = evaluate_models(ds, out)
     (out / "report_data" / "results.json").write_text(json.dumps(results) + "\n")
@@ -146,7 +146,7 @@ def _postfilter_timing(path: Path, repeats: int = 300) -> dict:
     """Median time of one post-filter window through onnxruntime on one thread."""
     import numpy as np
 
-    from controller.inference import OnnxModel
+    from headsync.controller.inference import OnnxModel
 
     model = OnnxModel(path, "postfilter")
     x = np.random.default_rng(0).normal(size=(1, model.card.input_size)).astype(np.float32)
@@ -179,8 +179,8 @@ def _print_summary(summary, synth_info, study_s: float, eval_s: float, total: fl
 
 
 def run_report(args: argparse.Namespace) -> int:
-    from controller.errors import InputError
-    from models.training.report import write_report
+    from headsync.core.errors import InputError
+    from headsync.models.training.report import write_report
 
     out = Path(args.out)
     data = out / "report_data"
@@ -196,7 +196,7 @@ def run_report(args: argparse.Namespace) -> int:
         if corpus is None or not Path(corpus).is_dir():
             raise InputError(f"corpus folder {corpus!r} not found: give --corpus DIR (the "
                              "corpus the models were trained on) or --no-eval")
-        from models.training.train import load_dataset
+        from headsync.models.training.train import load_dataset
 
         ds = load_dataset(corpus, progress=sys.stderr.isatty())
         path = _evaluate_and_report(out, ds, corpus, command)

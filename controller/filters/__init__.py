@@ -10,12 +10,12 @@ import importlib
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
-from controller.filters.fir import FirFilter, gaussian, moving_average, savitzky_golay
-from controller.filters.one_euro import Identity, OneEuroFilter
+from headsync.controller.filters.fir import FirFilter, gaussian, moving_average, savitzky_golay
+from headsync.controller.filters.one_euro import Identity, OneEuroFilter
 
 if TYPE_CHECKING:
-    from controller.config import PipelineConfig
-    from controller.stream import Stage
+    from headsync.controller.config import PipelineConfig
+    from headsync.controller.stream import Stage
 
 
 def _mva(cfg: PipelineConfig, mode: str) -> Stage:
@@ -40,7 +40,7 @@ def _identity(cfg: PipelineConfig, mode: str) -> Stage:
 
 
 def _autoencoder(cfg: PipelineConfig, mode: str) -> Stage:
-    module = importlib.import_module("controller.filters.autoencoder")
+    module = importlib.import_module("headsync.controller.filters.autoencoder")
     return module.AutoencoderFilter.from_config(cfg, mode)
 
 
@@ -59,7 +59,7 @@ def make_filter(cfg: PipelineConfig, method: str | None = None, mode: str | None
     """The motion filter named ``method`` (default ``cfg.filter.method``) for ``mode``."""
     method = method or cfg.filter.method
     if method not in FILTERS:
-        from controller.errors import InputError
+        from headsync.core.errors import InputError
 
         raise InputError(f"unknown filter {method!r} (choose from {', '.join(FILTERS)})")
     return FILTERS[method](cfg, mode or cfg.mode)

@@ -27,10 +27,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-from controller.inference import MOTION_DIM, OnnxModel, load_postfilter
+from headsync.controller.inference import MOTION_DIM, OnnxModel, load_postfilter
 
 if TYPE_CHECKING:
-    from controller.config import PipelineConfig
+    from headsync.controller.config import PipelineConfig
 
 # Keeps every weight positive, so a frame covered only by a window edge still gets a
 # well-defined output (the contract's "small floor so weights never vanish").

@@ -8,8 +8,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.filters.fir import gaussian, moving_average
-from controller.metrics import hf_power_share
+from headsync.controller.filters.fir import gaussian, moving_average
+from headsync.controller.metrics import hf_power_share
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 
-from controller.rates import FRAME_RATE_HZ
+from headsync.core.rates import FRAME_RATE_HZ
 
 
 def _alpha(cutoff_hz: float | np.ndarray, rate_hz: float) -> float | np.ndarray:

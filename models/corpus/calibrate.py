@@ -30,9 +30,9 @@ from pathlib import Path
 import numpy as np
 from scipy.signal import butter, sosfiltfilt, welch
 
-from controller.errors import InputError
-from controller.motion_io import read_motion_csv
-from controller.rates import FRAME_RATE_HZ
+from headsync.controller.motion_io import read_motion_csv
+from headsync.core.errors import InputError
+from headsync.core.rates import FRAME_RATE_HZ
 
 log = logging.getLogger(__name__)
 
@@ -193,7 +193,7 @@ def load_corpus_motion(corpus_dir: str | Path, speakers: list[str] | None = None
     Returns:
         (motions, vads, names); a vad is None where the corpus has no ``.vad.csv``.
     """
-    from models.corpus.generate import read_vad_csv
+    from headsync.models.corpus.generate import read_vad_csv
 
     root = Path(corpus_dir)
     if not root.is_dir():

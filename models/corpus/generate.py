@@ -27,11 +27,11 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.errors import InputError
-from controller.motion_io import write_motion_csv
-from controller.rates import FRAME_RATE_HZ, SAMPLE_RATE_HZ
-from models.corpus import motion, prosody, synth
-from models.corpus.speakers import SpeakerStyle, make_speakers, make_splits
+from headsync.controller.motion_io import write_motion_csv
+from headsync.core.errors import InputError
+from headsync.core.rates import FRAME_RATE_HZ, SAMPLE_RATE_HZ
+from headsync.models.corpus import motion, prosody, synth
+from headsync.models.corpus.speakers import SpeakerStyle, make_speakers, make_splits
 
 log = logging.getLogger(__name__)
 
@@ -184,7 +184,7 @@ def generate_corpus(out: str | Path, minutes: float = 60.0, n_speakers: int = 12
     if jobs < 1:
         raise InputError(f"--jobs must be >= 1, got {jobs}")
     if not synth.espeak_available():
-        from controller.errors import RuntimeFailure
+        from headsync.core.errors import RuntimeFailure
 
         raise RuntimeFailure("espeak-ng is not installed (Debian: apt-get install espeak-ng)")
     t0 = time.perf_counter()

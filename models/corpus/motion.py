@@ -27,9 +27,9 @@ import numpy as np
 from scipy.signal import butter, lfilter, sosfilt
 from scipy.spatial.transform import Rotation
 
-from controller.rates import FRAME_RATE_HZ
-from models.corpus.prosody import Prosody
-from models.corpus.speakers import SpeakerStyle
+from headsync.core.rates import FRAME_RATE_HZ
+from headsync.models.corpus.prosody import Prosody
+from headsync.models.corpus.speakers import SpeakerStyle
 
 FS = float(FRAME_RATE_HZ)
 NOD_DEG = (1.0, 6.0)      # nod amplitude range (DESIGN.md)

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.signal import butter, find_peaks, sosfiltfilt
 
-from controller.rates import FRAME_RATE_HZ, HOP_SAMPLES, SAMPLE_RATE_HZ
+from headsync.core.rates import FRAME_RATE_HZ, HOP_SAMPLES, SAMPLE_RATE_HZ
 
 MIN_PAUSE_S = 0.2   # a silence this long separates phrases (DESIGN.md)
 MIN_PHRASE_S = 0.15  # shorter bursts are clicks, not phrases

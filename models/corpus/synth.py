@@ -19,9 +19,9 @@ from xml.sax.saxutils import escape
 import numpy as np
 from scipy.signal import resample_poly
 
-from controller.errors import InputError, RuntimeFailure
-from controller.rates import FRAME_RATE_HZ, HOP_SAMPLES, SAMPLE_RATE_HZ
-from models.corpus.speakers import SpeakerStyle
+from headsync.core.errors import InputError, RuntimeFailure
+from headsync.core.rates import FRAME_RATE_HZ, HOP_SAMPLES, SAMPLE_RATE_HZ
+from headsync.models.corpus.speakers import SpeakerStyle
 
 log = logging.getLogger(__name__)
 
@@ -358,7 +358,7 @@ def sample_speech(seed: int = 0, max_s: float = 18.0) -> Utterance:
     Phrases are added while they fit in ``max_s``; shorter than a corpus file, no long
     listening silence, so a demo shows mostly speech-driven motion.
     """
-    from models.corpus.speakers import make_speakers
+    from headsync.models.corpus.speakers import make_speakers
 
     style = make_speakers(1, seed)[0]
     style = SpeakerStyle.from_dict({**style.to_dict(), "listen_prob": 0.0})

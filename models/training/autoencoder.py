@@ -33,7 +33,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from models.training.data import WindowTable
+from headsync.models.training.data import WindowTable
 
 log = logging.getLogger(__name__)
 

@@ -17,9 +17,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from controller.config import FeatureConfig
-from controller.errors import InputError
-from models.training.loaders import RawCorpus, Recording, energy_vad
+from headsync.controller.config import FeatureConfig
+from headsync.core.errors import InputError
+from headsync.models.training.loaders import RawCorpus, Recording, energy_vad
 
 log = logging.getLogger(__name__)
 
@@ -70,7 +70,7 @@ class Dataset:
 
 def featurise(rec: Recording, cfg: FeatureConfig) -> Utterance:
     """MFCC and loudness of one recording, trimmed to the motion's frame count."""
-    from controller.features import log_energy, mfcc
+    from headsync.controller.features import log_energy, mfcc
 
     feats = mfcc(rec.audio, cfg)
     energy = log_energy(rec.audio, cfg)

@@ -26,9 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from controller import metrics
-from controller.rates import FRAME_RATE_HZ
-from models.training.data import Dataset, Norm, Utterance
+from headsync.controller import metrics
+from headsync.core.rates import FRAME_RATE_HZ
+from headsync.models.training.data import Dataset, Norm, Utterance
 
 log = logging.getLogger(__name__)
 
@@ -134,7 +134,7 @@ def _nmse(ref: np.ndarray, pred: np.ndarray, var: np.ndarray) -> float:
 
 
 def _best_linear(clean: list[np.ndarray], noisy: list[np.ndarray], var: np.ndarray) -> dict:
-    from controller.filters import gaussian, moving_average
+    from headsync.controller.filters import gaussian, moving_average
 
     ref = np.concatenate(clean)
 
@@ -153,7 +153,7 @@ def denoising(utts: list[Utterance], ae_filters: dict, norm: Norm) -> dict:
     """The paper's two noise types on clean test motion, filtered by each post-filter and by
     the best moving average / Gaussian filter (searched on the same test data, which favours
     the baselines)."""
-    from controller.noise import dropout_noise, gaussian_noise
+    from headsync.controller.noise import dropout_noise, gaussian_noise
 
     clean = [u.motion for u in utts]
     ref = np.concatenate(clean)
@@ -183,14 +183,14 @@ def still_wobble_deg(f, pose: np.ndarray, n: int = 400) -> list[float]:
 
 
 def _load_filter(path: Path):
-    from controller.filters.autoencoder import AutoencoderFilter
-    from controller.inference import OnnxModel
+    from headsync.controller.filters.autoencoder import AutoencoderFilter
+    from headsync.controller.inference import OnnxModel
 
     return AutoencoderFilter(OnnxModel(path, "postfilter"))
 
 
 def _load_regressor(path: Path):
-    from controller.inference import OnnxModel, RegressorStage
+    from headsync.controller.inference import OnnxModel, RegressorStage
 
     return RegressorStage(OnnxModel(path, "regressor"))
 
@@ -231,10 +231,10 @@ def _shipped_postfilter_design(models_dir: Path) -> str | None:
 def evaluate_models(ds: Dataset, models_dir: Path, candidates_dir: Path | None = None,
                     split: str = "test") -> dict:
     """Evaluate the shipped models on ``split``; returns the results dictionary."""
-    from controller.config import PipelineConfig
-    from controller.features import StreamingMfcc
-    from controller.filters import OneEuroFilter, gaussian, moving_average, savitzky_golay
-    from controller.filters.matching import match_hf_share
+    from headsync.controller.config import PipelineConfig
+    from headsync.controller.features import StreamingMfcc
+    from headsync.controller.filters import OneEuroFilter, gaussian, moving_average, savitzky_golay
+    from headsync.controller.filters.matching import match_hf_share
 
     models_dir = Path(models_dir)
     candidates_dir = candidates_dir or models_dir / "report_data" / "candidates"

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from controller.errors import RuntimeFailure
+from headsync.core.errors import RuntimeFailure
 
 log = logging.getLogger(__name__)
 

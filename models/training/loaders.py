@@ -29,8 +29,8 @@ from scipy.io import wavfile
 from scipy.signal import resample_poly
 from scipy.spatial.transform import Rotation
 
-from controller.errors import InputError
-from controller.rates import FRAME_RATE_HZ, HOP_SAMPLES, SAMPLE_RATE_HZ
+from headsync.core.errors import InputError
+from headsync.core.rates import FRAME_RATE_HZ, HOP_SAMPLES, SAMPLE_RATE_HZ
 
 log = logging.getLogger(__name__)
 
@@ -208,7 +208,7 @@ def read_bvh_head(path: str | Path) -> np.ndarray:
     """
     import bvhio
 
-    from controller.motion_io import resample_to_frame_rate
+    from headsync.controller.motion_io import resample_to_frame_rate
 
     path = Path(path)
     container = _parse_bvh(path, bvhio)
@@ -289,7 +289,7 @@ def _split_name(path: Path) -> tuple[str, str | None]:
 
 
 def _read_motion(path: Path, kind: str) -> np.ndarray:
-    from controller.motion_io import read_motion_csv, read_openface_csv
+    from headsync.controller.motion_io import read_motion_csv, read_openface_csv
 
     if kind == "csv":
         return read_motion_csv(path)

@@ -22,8 +22,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from models.training.autoencoder import Budget, TrainResult, finish_training
-from models.training.data import FrameTable
+from headsync.models.training.autoencoder import Budget, TrainResult, finish_training
+from headsync.models.training.data import FrameTable
 
 log = logging.getLogger(__name__)
 

@@ -141,7 +141,7 @@ def fig_excerpt(results: dict, path: Path) -> None:
 
 
 def _targets_section(results: dict | None, bench: dict | None, sizes_mb: float | None) -> str:
-    from models.training.evaluate import targets
+    from headsync.models.training.evaluate import targets
 
     lines = ["## Targets", ""]
     if results is None:
@@ -164,7 +164,7 @@ def _missed_targets_explained(results: dict, missed: list[dict]) -> list[str]:
     """Why each missed target is missed, from the numbers of this evaluation."""
     if not missed:
         return []
-    from models.training.evaluate import VARIANTS
+    from headsync.models.training.evaluate import VARIANTS
 
     rows = results["filters"]
     prop, raw = rows["ProposedF"], rows["NonFilter"]
@@ -388,7 +388,7 @@ def _corpus_section(corpus_dir: str | None) -> str:
     if not corpus_dir:
         return f"{head}\n\nNo corpus given."
     try:
-        from models.corpus import calibrate
+        from headsync.models.corpus import calibrate
     except ImportError:
         return f"{head}\n\nmodels.corpus.calibrate is not available."
     try:
@@ -411,7 +411,7 @@ def write_report(out: Path, command: str, corpus_dir: str | None = None,
     fig_dir.mkdir(parents=True, exist_ok=True)
     sizes = None
     try:
-        from models.training.train import check_sizes
+        from headsync.models.training.train import check_sizes
 
         sizes = check_sizes(out)
     except Exception:  # missing models are reported by the targets section as n/a

@@ -17,7 +17,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
-from models.training.autoencoder import (
+from headsync.models.training.autoencoder import (
     AESpec,
     Budget,
     count_parameters,
@@ -25,7 +25,7 @@ from models.training.autoencoder import (
     fixed_sets,
     train_autoencoder,
 )
-from models.training.data import Dataset, WindowTable, fit_norm
+from headsync.models.training.data import Dataset, WindowTable, fit_norm
 
 log = logging.getLogger(__name__)
 

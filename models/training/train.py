@@ -28,10 +28,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from controller.config import FeatureConfig
-from controller.errors import InputError
-from models.training import export
-from models.training.autoencoder import (
+from headsync.controller.config import FeatureConfig
+from headsync.core.errors import InputError
+from headsync.models.training import export
+from headsync.models.training.autoencoder import (
     STILL_WEIGHT,
     AESpec,
     Budget,
@@ -42,8 +42,8 @@ from models.training.autoencoder import (
     low_latency_row_weights,
     train_autoencoder,
 )
-from models.training.data import Dataset, FrameTable, Norm, WindowTable, fit_norm
-from models.training.regressor import RegSpec, predict_table, train_regressor
+from headsync.models.training.data import Dataset, FrameTable, Norm, WindowTable, fit_norm
+from headsync.models.training.regressor import RegSpec, predict_table, train_regressor
 
 log = logging.getLogger(__name__)
 
@@ -294,7 +294,7 @@ def run_training(ds: Dataset, out: Path, plan: Plan, progress: bool = True,
 
     # --- post-filter designs ---------------------------------------------------------------
     ae_results: dict[str, TrainResult] = {}
-    from models.training.autoencoder import evaluate_sets
+    from headsync.models.training.autoencoder import evaluate_sets
 
     inv_var = torch.from_numpy(1.0 / np.maximum(ae_train.clean.var(axis=0), 1e-8)).float()
     ae_val_scores: dict[str, dict[str, float]] = {}
@@ -394,8 +394,8 @@ def load_dataset(corpus: str | Path, features: FeatureConfig | None = None,
     Raises:
         InputError: nothing usable in the folder, or a split without utterances.
     """
-    from models.training.data import build_dataset
-    from models.training.loaders import load_corpus
+    from headsync.models.training.data import build_dataset
+    from headsync.models.training.loaders import load_corpus
 
     raw = load_corpus(corpus, progress=progress)
     return build_dataset(raw, features or FeatureConfig(), progress=progress)

@@ -2,4 +2,4 @@
 
 # Imported before any benchmark imports numpy, so the benchmarks run with the controller's
 # BLAS settings (one OpenBLAS thread, see controller/__init__.py), as `headsync` does.
-import controller  # noqa: F401
+import headsync.controller  # noqa: F401

@@ -22,10 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.config import REPO_ROOT, load_profile
-from firmware_bridge.driver import DynamixelHead
-from firmware_bridge.protocol import sync_read, sync_write, wire_time_s
-from firmware_bridge.virtual_bus import VirtualBus
+from headsync.core.profile import load_profile
+from headsync.firmware_bridge.driver import DynamixelHead
+from headsync.firmware_bridge.protocol import sync_read, sync_write, wire_time_s
+from headsync.firmware_bridge.virtual_bus import VirtualBus
+from tests.helpers import REPO_ROOT
 
 PROFILE_PATH = REPO_ROOT / "config/robots/xl430_head.toml"
 BAUD = 1_000_000
@@ -37,8 +38,8 @@ CPU_TARGET_PERCENT = 5.0
 @contextlib.contextmanager
 def emulator_process(link: Path):
     """``headsync emulate --link`` in its own process; yields once the link exists."""
-    proc = subprocess.Popen([sys.executable, "-m", "controller.cli", "emulate", "--profile",
-                             str(PROFILE_PATH), "--link", str(link)], cwd=REPO_ROOT,
+    proc = subprocess.Popen([sys.executable, "-m", "headsync.controller.cli", "emulate",
+                             "--profile", str(PROFILE_PATH), "--link", str(link)], cwd=REPO_ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     try:
         proc.stdout.readline()
@@ -136,7 +137,7 @@ def hardware_error_latency(repeats: int = 10) -> list[float]:
     random phase of the 20 Hz read cycle each time (in-process bus)."""
     import random
 
-    from firmware_bridge.tables import HardwareError
+    from headsync.firmware_bridge.tables import HardwareError
 
     profile = load_profile(PROFILE_PATH)
     rng = random.Random(1)

@@ -28,8 +28,8 @@ def predictability(n_speakers: int = 3, seconds: float = 30.0) -> np.ndarray:
     draws is E[motion | speech, speaker], the best any regressor can predict under MSE; its
     variance over the total variance is the achievable R^2 (1 - the lowest reachable nMSE).
     """
-    from models.corpus import motion, prosody, synth
-    from models.corpus.speakers import make_speakers
+    from headsync.models.corpus import motion, prosody, synth
+    from headsync.models.corpus.speakers import make_speakers
 
     out = []
     for i, style in enumerate(make_speakers(12, seed=0)[:n_speakers]):
@@ -46,7 +46,7 @@ def predictability(n_speakers: int = 3, seconds: float = 30.0) -> np.ndarray:
 
 
 def run() -> list[dict]:
-    from models.corpus.generate import generate_corpus
+    from headsync.models.corpus.generate import generate_corpus
 
     if shutil.which("espeak-ng") is None:
         return [{"group": "corpus", "name": "60 min / 12 speakers generation", "value": None,

@@ -11,9 +11,9 @@ import time
 
 import numpy as np
 
-from controller.audio.conditioning import InputConditioner
-from controller.features import StreamingMfcc, mfcc
-from controller.rates import SAMPLE_RATE_HZ
+from headsync.controller.audio.conditioning import InputConditioner
+from headsync.controller.features import StreamingMfcc, mfcc
+from headsync.core.rates import SAMPLE_RATE_HZ
 
 REPEATS = 5
 STREAM_SECONDS = 10

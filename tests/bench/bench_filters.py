@@ -2,8 +2,14 @@
 
 from __future__ import annotations
 
-from controller.filters import Identity, OneEuroFilter, gaussian, moving_average, savitzky_golay
-from controller.stream import run_stream, split_chunks
+from headsync.controller.filters import (
+    Identity,
+    OneEuroFilter,
+    gaussian,
+    moving_average,
+    savitzky_golay,
+)
+from headsync.controller.stream import run_stream, split_chunks
 from tests.bench.timing import median_seconds
 from tests.helpers import head_motion
 

@@ -51,12 +51,14 @@ def model_config(tmp: Path) -> tuple[Path | None, str]:
 def realtime_run(config_path: Path | None, mode: str, backend: str = "dry-run",
                  port: str | None = None) -> dict:
     """One real-time run of the speech sample; the runtime's summary."""
-    from controller.audio.wav import WavSource
-    from controller.config import load_config, load_profile, resolve_path
-    from controller.driver import make_driver
-    from controller.pipeline import build_pipeline
-    from controller.runtime import Runtime
-    from controller.status import StatusLine
+    from headsync.controller.audio.wav import WavSource
+    from headsync.controller.commands.backends import make_driver
+    from headsync.controller.config import load_config
+    from headsync.controller.pipeline import build_pipeline
+    from headsync.controller.runtime import Runtime
+    from headsync.controller.status import StatusLine
+    from headsync.core.profile import load_profile
+    from headsync.core.resources import resolve_path
 
     cfg = load_config(config_path, {"runtime": {"ramp_s": 0.3}})
     profile = load_profile(resolve_path(cfg.runtime.profile))
@@ -101,7 +103,7 @@ def _latency_rows(s: dict, mode: str, models: str, backend: str) -> list[dict]:
 
 
 def _emulated_bus_run(config_path: Path | None, mode: str) -> dict | None:
-    emu = subprocess.Popen([sys.executable, "-m", "controller.cli", "emulate"], cwd=REPO,
+    emu = subprocess.Popen([sys.executable, "-m", "headsync.controller.cli", "emulate"], cwd=REPO,
                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     try:
         port = emu.stdout.readline().strip()
@@ -115,8 +117,8 @@ def _emulated_bus_run(config_path: Path | None, mode: str) -> dict | None:
 
 def _cpu_per_stage(config_path: Path | None, mode: str) -> dict[str, float]:
     """Median CPU ms per second of audio of each stage, 10 ms blocks as in a live run."""
-    from controller.config import load_config
-    from controller.pipeline import STAGES, build_pipeline, read_wav
+    from headsync.controller.config import load_config
+    from headsync.controller.pipeline import STAGES, build_pipeline, read_wav
 
     cfg = load_config(config_path)
     audio = read_wav(SPEECH)[: 10 * 16000]
@@ -134,8 +136,8 @@ def _cpu_per_stage(config_path: Path | None, mode: str) -> dict[str, float]:
 
 def _predict_speed(config_path: Path | None, mode: str) -> tuple[float, float]:
     """(x real time in process CPU time, x real time in wall time), medians of 3."""
-    from controller.config import load_config
-    from controller.pipeline import build_pipeline, read_wav
+    from headsync.controller.config import load_config
+    from headsync.controller.pipeline import build_pipeline, read_wav
 
     cfg = load_config(config_path)
     one = read_wav(SPEECH)

@@ -50,7 +50,7 @@ def run() -> list[dict]:
 
 
 def _rows(folder: Path, which: str) -> list[dict]:
-    from controller.inference import OnnxModel
+    from headsync.controller.inference import OnnxModel
 
     rows: list[dict] = []
     rng = np.random.default_rng(0)

@@ -12,16 +12,18 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.config import REPO_ROOT, load_config, load_profile, resolve_path
+from headsync.controller.config import load_config
+from headsync.core.profile import load_profile
+from headsync.core.resources import resolve_path
 from tests.bench.timing import median_seconds
-from tests.helpers import head_motion
+from tests.helpers import REPO_ROOT, head_motion
 
 PROFILE = REPO_ROOT / "config/robots/xl430_head.toml"
 SAMPLE = REPO_ROOT / "sim/assets/sample_speech.wav"
 
 
 def _physics_rows() -> list[dict]:
-    from sim.backend import MujocoHead
+    from headsync.sim.backend import MujocoHead
 
     config, profile = load_config(), load_profile(PROFILE)
     seconds = 20.0
@@ -39,7 +41,7 @@ def _physics_rows() -> list[dict]:
              "value": seconds / t, "unit": "x real time", "target": ">= 50",
              "ok": seconds / t >= 50, "detail": f"median of 5 runs of {seconds:.0f} s"}]
 
-    from sim.servo_physics import MujocoServoPhysics
+    from headsync.sim.servo_physics import MujocoServoPhysics
 
     def bus_physics() -> None:
         # what the virtual bus does on every goal write: set three goals, step to "now"
@@ -60,9 +62,9 @@ def _physics_rows() -> list[dict]:
 
 
 def _render_rows() -> list[dict]:
-    import sim
-    from sim.head_model import joint_ids, load_model
-    from sim.render import HeadRenderer
+    from headsync import sim
+    from headsync.sim.head_model import joint_ids, load_model
+    from headsync.sim.render import HeadRenderer
 
     model = load_model(load_profile(PROFILE))
     qadr = joint_ids(model)[0]

@@ -1,0 +1,95 @@
+"""The head drivers and servo physics the command line can choose, wired explicitly.
+
+This is the edge of the layering: the controller knows only the head-driver protocol
+(:class:`headsync.core.head.HeadDriver`), the bus layer only the servo-physics protocol; here
+each name a user may give (``runtime.backend``, ``--backend``, ``--physics``) is bound to
+its implementation. Each factory imports its backend when called, so a command loads only
+the backend it uses.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+from headsync.core.errors import InputError
+
+if TYPE_CHECKING:
+    from headsync.controller.config import PipelineConfig
+    from headsync.core.head import HeadDriver
+    from headsync.core.profile import RobotProfile
+    from headsync.firmware_bridge.physics import ServoPhysics
+
+DriverFactory = Callable[["RobotProfile", "PipelineConfig", "str | None"], "HeadDriver"]
+
+
+def _dry_run(profile: RobotProfile, config: PipelineConfig, port: str | None) -> HeadDriver:
+    from headsync.controller.dry_run import DryRunHead
+
+    return DryRunHead(profile, config, port)
+
+
+def _mujoco(profile: RobotProfile, config: PipelineConfig, port: str | None) -> HeadDriver:
+    from headsync.sim.backend import MujocoHead
+
+    return MujocoHead(profile, config, port)
+
+
+def _dynamixel(profile: RobotProfile, config: PipelineConfig, port: str | None) -> HeadDriver:
+    from headsync.firmware_bridge.driver import DynamixelHead
+
+    return DynamixelHead(profile, config, port)
+
+
+HEAD_DRIVERS: dict[str, DriverFactory] = {
+    "dry-run": _dry_run,
+    "mujoco": _mujoco,
+    "dynamixel": _dynamixel,
+}
+
+
+def make_driver(backend: str, profile: RobotProfile, config: PipelineConfig,
+                port: str | None = None) -> HeadDriver:
+    """The head driver named ``backend`` (a key of :data:`HEAD_DRIVERS`) for ``profile``.
+
+    Raises:
+        InputError: ``backend`` names no driver.
+    """
+    try:
+        factory = HEAD_DRIVERS[backend]
+    except KeyError:
+        raise InputError(f"unknown backend {backend!r}; choose one of "
+                         f"{', '.join(HEAD_DRIVERS)}") from None
+    return factory(profile, config, port)
+
+
+def _simple_physics(profile: RobotProfile) -> ServoPhysics:
+    from headsync.firmware_bridge.physics import SimpleServoPhysics
+
+    return SimpleServoPhysics(profile)
+
+
+def _mujoco_physics(profile: RobotProfile) -> ServoPhysics:
+    from headsync.sim.servo_physics import MujocoServoPhysics
+
+    return MujocoServoPhysics(profile)
+
+
+SERVO_PHYSICS: dict[str, Callable[[RobotProfile], ServoPhysics]] = {
+    "simple": _simple_physics,
+    "mujoco": _mujoco_physics,
+}
+
+
+def make_physics(name: str, profile: RobotProfile) -> ServoPhysics:
+    """The servo physics named ``name`` (a key of :data:`SERVO_PHYSICS`) for ``profile``.
+
+    Raises:
+        InputError: ``name`` names no physics.
+    """
+    try:
+        factory = SERVO_PHYSICS[name]
+    except KeyError:
+        raise InputError(f"unknown physics {name!r}; choose one of "
+                         f"{', '.join(SERVO_PHYSICS)}") from None
+    return factory(profile)

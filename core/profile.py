@@ -1,0 +1,83 @@
+"""The robot profile schema (``config/robots/*.toml``): servos, limits, gains, bus settings.
+
+A profile describes one physical head: which servo drives which joint, its ID, direction,
+zero offset, limits and gains, and how the bus is run. Every head driver (Dynamixel, MuJoCo,
+dry run) reads the same profile, so a head simulated from it behaves like the one it names.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from headsync.core.joints import JOINT_ORDER, SERVO_MODELS
+from headsync.core.settings import field, from_dict, load_toml
+
+
+@dataclass(frozen=True)
+class JointProfile:
+    id: int = field(range=(0, 252))
+    model: str = field(choices=SERVO_MODELS)
+    direction: int = field(1, choices=(1, -1))
+    zero_offset_rad: float = field(0.0, range=(-3.1416, 3.1416),
+                                   doc="joint angle 0 = this servo angle from its centre")
+    min_rad: float = field(-1.0, range=(-3.1416, 3.1416))
+    max_rad: float = field(1.0, range=(-3.1416, 3.1416))
+    max_velocity_rad_s: float = field(3.0, range=(0.01, 20.0))
+    profile_velocity: int = field(0, range=(0, 32767), doc="0 = unlimited, 0.229 rpm units")
+    profile_acceleration: int = field(0, range=(0, 32767), doc="0 = unlimited, 214.577 rev/min2")
+    p_gain: int = field(800, range=(0, 16383))
+    i_gain: int = field(0, range=(0, 16383))
+    d_gain: int = field(0, range=(0, 16383))
+    neutral_rad: float = field(0.0, range=(-3.1416, 3.1416))
+
+    def __post_init__(self) -> None:
+        if not self.min_rad < self.max_rad:
+            raise ValueError(f"joint limits inverted: min_rad {self.min_rad} >= "
+                             f"max_rad {self.max_rad}")
+        if not self.min_rad <= self.neutral_rad <= self.max_rad:
+            raise ValueError(f"neutral_rad {self.neutral_rad} outside "
+                             f"[{self.min_rad}, {self.max_rad}]")
+
+
+@dataclass(frozen=True)
+class RobotProfile:
+    name: str
+    port: str = "/dev/ttyUSB0"
+    baud_rate: int = field(1_000_000, choices=(9600, 57600, 115200, 1_000_000, 2_000_000,
+                                               3_000_000, 4_000_000, 4_500_000))
+    read_rate_hz: float = field(20.0, range=(0.0, 100.0))
+    watchdog_ms: int = field(100, range=(0, 2540), doc="bus watchdog; 0 = off; 20 ms units")
+    silence_timeout_ms: int = field(300, range=(20, 10000))
+    max_retries: int = field(3, range=(0, 20))
+    reply_margin_ms: float = field(8.0, range=(0.5, 500.0),
+                                   doc="wait for a status packet beyond its wire time")
+    hardware_error_policy: str = field("stop", choices=("stop", "reboot"))
+    cooldown_s: float = field(5.0, range=(0.0, 600.0))
+    shutdown: str = field("torque_off", choices=("torque_off", "hold"))
+    joints: dict[str, JointProfile] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        missing = [j for j in JOINT_ORDER if j not in self.joints]
+        extra = [j for j in self.joints if j not in JOINT_ORDER]
+        if missing or extra:
+            raise ValueError(f"joints must be exactly {', '.join(JOINT_ORDER)} "
+                             f"(missing: {missing or 'none'}, unknown: {extra or 'none'})")
+        ids = [j.id for j in self.joints.values()]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"joint ids must be distinct, got {ids}")
+        if self.watchdog_ms % 20:
+            raise ValueError(f"watchdog_ms = {self.watchdog_ms} must be a multiple of 20")
+
+    def joint(self, name: str) -> JointProfile:
+        return self.joints[name]
+
+
+def load_profile(path: str | Path) -> RobotProfile:
+    """Load a robot profile TOML (complete, not merged)."""
+    return from_dict(RobotProfile, load_toml(path), str(path))
+
+
+def is_profile_table(table: dict) -> bool:
+    """Whether a TOML table is a robot profile (it has a ``joints`` table)."""
+    return "joints" in table

@@ -1,0 +1,80 @@
+"""Config files: defaults load, user files merge, every kind of mistake names file and key."""
+
+import pytest
+
+from headsync.controller.cli import main
+from headsync.controller.config import load_config
+from headsync.core.profile import load_profile
+from headsync.core.settings import ConfigError
+from tests.helpers import CONFIG_DIR
+
+
+def write(tmp_path, text, name="c.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def test_defaults_load_and_are_frozen():
+    cfg = load_config()
+    assert cfg.filter.method == "ae" and cfg.rates.hop_samples == 160
+    with pytest.raises(AttributeError):
+        cfg.mode = "low-latency"
+
+
+def test_user_file_merges_onto_defaults(tmp_path):
+    text = '[filter]\nmethod = "gaussian"\n[filter.gaussian]\nsigma = 3'
+    cfg = load_config(write(tmp_path, text))
+    assert cfg.filter.method == "gaussian" and cfg.filter.gaussian.sigma == 3.0
+    assert cfg.filter.mva.window == 35  # untouched defaults stay
+
+
+@pytest.mark.parametrize("text, culprit", [
+    ("[filter]\nmethodd = 'ae'", "filter.methodd"),
+    ("[filter.gaussian]\nsigma = 'wide'", "filter.gaussian.sigma"),
+    ("[filter.mva]\nwindow = 0", "filter.mva.window"),
+    ("[filter.mva]\nwindow = 3.5", "filter.mva.window"),
+    ("mode = 'fast'", "mode"),
+    ("[runtime]\nbackend = 'serial'", "runtime.backend"),
+    ("[features]\nwin_ms = 33.33", "hop"),
+    ("[mapping.idle]\nenabled = 1", "mapping.idle.enabled"),
+    ("[filter\nmethod = 'ae'", "invalid TOML"),
+])
+def test_bad_config_names_file_and_key(tmp_path, text, culprit):
+    path = write(tmp_path, text)
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    assert str(path) in str(err.value) and culprit in str(err.value)
+
+
+def test_range_error_states_allowed_range(tmp_path):
+    with pytest.raises(ConfigError, match=r"out of range \[1, 501\]"):
+        load_config(write(tmp_path, "[filter.mva]\nwindow = 1000"))
+
+
+@pytest.mark.parametrize("name", ["xl430_head.toml", "xl330_head.toml"])
+def test_shipped_profiles_load(name):
+    profile = load_profile(CONFIG_DIR / "robots" / name)
+    assert [j.id for j in profile.joints.values()] == [1, 2, 3]
+
+
+@pytest.mark.parametrize("edit, culprit", [
+    (("max_rad = 0.6", "max_rad = -0.7"), "inverted"),
+    (("id = 2", "id = 1"), "distinct"),
+    (('model = "XL430-W250"', 'model = "AX-12"'), "joints.pan.model"),
+    (("watchdog_ms = 100", "watchdog_ms = 110"), "multiple of 20"),
+])
+def test_bad_profile_is_refused(tmp_path, edit, culprit):
+    text = (CONFIG_DIR / "robots" / "xl430_head.toml").read_text().replace(*edit, 1)
+    with pytest.raises(ConfigError, match=culprit):
+        load_profile(write(tmp_path, text))
+
+
+def test_cli_config_check(tmp_path, capsys):
+    assert main(["config", "check", str(CONFIG_DIR / "default.toml")]) == 0
+    assert "[filter.mva]" in capsys.readouterr().out
+    assert main(["config", "check", str(write(tmp_path, "[audio]\nblock_ms = -1"))]) == 2
+    err = capsys.readouterr().err
+    assert "audio.block_ms" in err and "out of range" in err
+    assert main(["config", "check", str(tmp_path / "missing.toml")]) == 2
+    assert "file not found" in capsys.readouterr().err
