@@ -9,7 +9,7 @@ DEB_PACKAGES := espeak-ng libportaudio2 pulseaudio pulseaudio-utils libasound2-p
 EXTRAS := dev,sim,train
 OUT ?= out
 
-.PHONY: help setup test sim bench train report lint clean
+.PHONY: help setup test sim bench train report lint typecheck wheel-check clean
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-8s %s\n", $$1, $$2}'
@@ -48,8 +48,21 @@ report: setup ## regenerate models/REPORT.md and its figures from the shipped mo
 	test -f $(OUT)/corpus/corpus.json || $(VENV)/bin/headsync corpus synth --out $(OUT)/corpus
 	$(VENV)/bin/headsync report --out models --corpus $(OUT)/corpus
 
-lint: setup ## ruff
+lint: setup typecheck ## ruff, the import layering contracts (pyproject.toml) and mypy
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/lint-imports
+
+# mypy cannot follow the editable install's import hook, and the folders are not named like
+# their modules (core/ is headsync.core), so it reads them through a tree of symlinks that
+# has the installed layout: build/typecheck/headsync/core -> core, and so on.
+TYPECHECK_DIRS := core controller firmware_bridge sim models config
+typecheck: setup ## mypy over the headsync packages (settings in pyproject.toml)
+	@mkdir -p build/typecheck/headsync
+	@for d in $(TYPECHECK_DIRS); do ln -sfn ../../../$$d build/typecheck/headsync/$$d; done
+	$(VENV)/bin/mypy
+
+wheel-check: setup ## build the wheel, install it in a fresh venv, run predict/run/sim from it
+	.ci/wheel-check.sh $(PY)
 
 clean: ## remove outputs and caches (keeps .venv)
 	rm -rf $(OUT) .pytest_cache .ruff_cache .hypothesis build *.egg-info

@@ -27,6 +27,7 @@ COMMAND_MODULES = [sim_cmd, config_cmd, corpus_cmd, motion_tools, servo_cmd, emu
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``headsync`` argument parser, with every command module's subcommands."""
     parser = argparse.ArgumentParser(
         prog="headsync",
         description="Speech-driven head motion for Dynamixel robot heads and a MuJoCo head.")
@@ -38,6 +39,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the ``headsync`` command line.
+
+    Args:
+        argv: arguments without the program name; ``None`` takes ``sys.argv[1:]``.
+
+    Returns:
+        Exit status: 0 on success, 2 for bad input, 1 for a runtime failure, 130 on Ctrl-C.
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from headsync.core.rates import Rates
-from headsync.core.resources import default_config_path
+from headsync.core.resources import default_config_path, resolve_path, shipped_path
 from headsync.core.settings import ConfigError, field, from_dict, load_toml, merge
 
 FILTER_METHODS = ("ae", "mva", "gaussian", "savgol", "one_euro", "none")
@@ -133,6 +133,7 @@ class RuntimeConfig:
 
 @dataclass(frozen=True)
 class PipelineConfig:
+    """The whole pipeline configuration: mode and one table per stage and the runtime."""
     mode: str = field("paper", choices=MODES)
     audio: AudioConfig = field(default_factory=AudioConfig)
     features: FeatureConfig = field(default_factory=FeatureConfig)
@@ -154,17 +155,47 @@ class PipelineConfig:
 
     @property
     def rates(self) -> Rates:
+        """The sample, frame and control rates these settings imply."""
         return Rates(sample_rate_hz=self.audio.sample_rate_hz, hop_ms=self.features.hop_ms,
                      win_ms=self.features.win_ms, control_rate_hz=self.runtime.control_rate_hz)
 
 
+def _anchor_paths(table: dict, source: Path) -> None:
+    """Make the relative file paths of the config file ``source`` relative to that file.
+
+    Done before merging because afterwards nobody knows which file a value came from. The
+    paths are ``runtime.profile`` and the model files under ``models``; a shipped name
+    (``config/robots/...``, ``models/...``) is kept as written, and ``overrides`` (the command
+    line) stay relative to the working directory.
+    """
+    slots: list[tuple[dict, str]] = []
+    runtime = table.get("runtime")
+    if isinstance(runtime, dict):
+        slots.append((runtime, "profile"))
+    models = table.get("models")
+    if isinstance(models, dict):
+        slots += [(pair, key) for pair in models.values() if isinstance(pair, dict)
+                  for key in ("regressor", "postfilter")]
+    for holder, key in slots:
+        written = holder.get(key)
+        if isinstance(written, str) and written and shipped_path(written) is None:
+            holder[key] = str(resolve_path(written, source))
+
+
 def load_config(path: str | Path | None = None, overrides: dict | None = None) -> PipelineConfig:
-    """Load the defaults, merge ``path`` and ``overrides`` onto them and validate."""
+    """Load the defaults, merge ``path`` and ``overrides`` onto them and validate.
+
+    A relative ``runtime.profile`` or model path in ``path`` names a file beside ``path``
+    (unless it names a shipped file), so a user's config, calibrated profile and trained
+    models can live together, e.g. in :func:`headsync.core.resources.user_config_dir`.
+    """
     defaults = default_config_path()
     table = load_toml(defaults)
     source = str(defaults)
     if path is not None:
-        table = merge(table, load_toml(path))
+        user = load_toml(path)
+        _anchor_paths(user, Path(path))
+        table = merge(table, user)
         source = str(path)
     if overrides:
         table = merge(table, overrides)

@@ -1,4 +1,4 @@
-"""The dry-run head: a :class:`~controller.driver.HeadDriver` that moves nothing and records.
+"""The dry-run head: a :class:`~headsync.core.head.HeadDriver` that moves nothing and records.
 
 It keeps the same safety envelope as the hardware backends (joint limits and the per-joint
 velocity limit of the robot profile, non-finite targets refused), so a run on the dry run
@@ -19,6 +19,7 @@ import numpy as np
 
 from headsync.core.errors import InputError, RuntimeFailure
 from headsync.core.head import JOINT_ORDER, DriverStats, JointState
+from headsync.core.safety import SafetyEnvelope
 
 if TYPE_CHECKING:
     from headsync.controller.config import PipelineConfig
@@ -45,9 +46,13 @@ class DryRunRecord:
 class DryRunHead:
     """A head that only records, with the profile's limits applied like a real driver.
 
+    Targets go through the same :class:`~headsync.core.safety.SafetyEnvelope` as on the
+    hardware, timed by the monotonic clock as a real driver's are.
+
     Args:
         profile: Robot profile (joint limits, neutral pose, velocity limits, shutdown policy).
-        config: Pipeline configuration (its control rate sets the per-tick velocity step).
+        config: Pipeline configuration (its control rate is the envelope's tick: the longest
+            time one write is credited with).
         port: Optional path of a CSV file that receives the record as it happens.
         initial_pose: Pose reported by :meth:`start` (joint order pan, tilt, roll); defaults to
             the profile's neutral pose. Lets tests start the head away from neutral.
@@ -60,13 +65,9 @@ class DryRunHead:
         self.record = DryRunRecord()
         self.started = False
         self.stopped = False
-        joints = [profile.joint(n) for n in JOINT_ORDER]
-        self.lower = np.array([j.min_rad for j in joints])
-        self.upper = np.array([j.max_rad for j in joints])
-        self.neutral = np.array([j.neutral_rad for j in joints])
-        # The velocity limit as a per-tick step: what a servo can follow in one control tick.
-        self.max_step = np.array([j.max_velocity_rad_s for j in joints]) / float(
-            config.runtime.control_rate_hz)
+        self.tick_s = 1.0 / float(config.runtime.control_rate_hz)
+        self.envelope = SafetyEnvelope.from_profile(profile, self.tick_s)
+        self.neutral = np.array([profile.joint(n).neutral_rad for n in JOINT_ORDER])
         pose = self.neutral if initial_pose is None else np.asarray(initial_pose, dtype=float)
         if pose.shape != (3,) or not np.all(np.isfinite(pose)):
             raise InputError(f"dry-run initial pose must be 3 finite angles, got {pose!r}")
@@ -89,27 +90,35 @@ class DryRunHead:
             self._fh.write(RECORD_HEADER + "\n")
         self.started = True
         self.stopped = False
+        now = time.monotonic()
+        # As a real driver does with the pose it reads: the first goal starts from here.
+        self.envelope.reset(self._pose, now)
         self._log("start", self._pose)
-        return JointState(t=time.monotonic(), position_rad=self._pose.copy())
+        return JointState(t=now, position_rad=self._pose.copy())
 
     def write_targets(self, targets_rad: np.ndarray) -> np.ndarray:
-        """Clamp to the joint and velocity limits, record, and return what was 'sent'."""
+        """Limit by the safety envelope, record, and return what was 'sent'.
+
+        ``stats.rejected_targets`` counts the targets the envelope refused or clamped.
+
+        Raises:
+            RuntimeFailure: Called before :meth:`start` or after :meth:`stop`.
+            ValueError: ``targets_rad`` does not hold exactly three values.
+        """
         if not self.started or self.stopped:
             raise RuntimeFailure("dry-run head: write_targets called while not started")
-        targets = np.asarray(targets_rad, dtype=float).reshape(3)
-        if not np.all(np.isfinite(targets)):
-            # A real driver refuses these rather than send garbage to a servo; so does this one.
+        res = self.envelope.apply(targets_rad, time.monotonic())
+        if res.limited:
             self.stats.rejected_targets += 1
-            return self._pose.copy()
-        clamped = np.clip(targets, self.lower, self.upper)
-        clamped = self._pose + np.clip(clamped - self._pose, -self.max_step, self.max_step)
-        if not np.allclose(clamped, targets, atol=1e-12):
-            self.stats.rejected_targets += 1
-        self._pose = clamped
-        self._last_sent = clamped.copy()
+        if res.rejected:
+            # A real driver refuses these rather than send garbage to a servo; so does this
+            # one: nothing is recorded, the last goal holds.
+            return res.sent
+        self._pose = res.sent.copy()
+        self._last_sent = res.sent.copy()
         self.stats.writes += 1
-        self._log("write", clamped)
-        return clamped.copy()
+        self._log("write", res.sent)
+        return res.sent
 
     def read_state(self) -> JointState | None:
         """The simulated read-back: the last target sent (None before the first write)."""
@@ -133,6 +142,21 @@ class DryRunHead:
     def pose(self) -> np.ndarray:
         """The simulated current pose."""
         return self._pose.copy()
+
+    @property
+    def lower(self) -> np.ndarray:
+        """Lower joint limits (pan, tilt, roll), radians: the envelope's."""
+        return self.envelope.min_rad.copy()
+
+    @property
+    def upper(self) -> np.ndarray:
+        """Upper joint limits (pan, tilt, roll), radians: the envelope's."""
+        return self.envelope.max_rad.copy()
+
+    @property
+    def max_step(self) -> np.ndarray:
+        """The largest move one write may make per joint: the velocity limit over one tick."""
+        return self.envelope.max_velocity * self.envelope.tick_s
 
     def _log(self, event: str, pose: np.ndarray) -> None:
         t = time.monotonic()

@@ -1,6 +1,6 @@
 """MFCC features, offline and streaming, shared by training and the real-time controller.
 
-The framing convention is fixed (COMMON.md, "MFCC frames"): frame ``t`` is centred on audio
+The framing convention is fixed (docs/design.md, "Conventions"): frame ``t`` is centred on audio
 sample ``t * hop`` (time ``t / 100`` s, the motion frame ``t``), the signal is zero padded by
 half an FFT before the start and after the end (librosa ``center=True, pad_mode="constant"``),
 so a signal of ``n`` samples has ``1 + n // hop`` frames. With the defaults: a 25 ms periodic
@@ -8,7 +8,7 @@ Hann window (400 samples) centred in a 512-point FFT, power spectrum, 40 Slaney 
 (Slaney-normalised, ``fmin_hz``..``fmax_hz``), ``10 * log10(max(mel, 1e-10))`` and an
 orthonormal DCT-II keeping 13 coefficients. This equals librosa's
 ``mfcc(S=power_to_db(melspectrogram(...), ref=1, amin=1e-10, top_db=None))`` (see
-tests/test_features.py for the tolerance) but needs only numpy.
+tests/unit/test_features.py for the tolerance) but needs only numpy.
 
 Only the ``win`` samples under the window contribute to a frame, and a circular shift does not
 change a magnitude spectrum, so each frame is computed as the FFT of its 400 windowed samples
@@ -33,7 +33,7 @@ POWER_FLOOR = 1e-10
 _OFFLINE_BLOCK_FRAMES = 4096
 
 
-def _hz_to_mel(hz: np.ndarray) -> np.ndarray:
+def _hz_to_mel(hz: np.ndarray | float) -> np.ndarray:
     """Slaney's mel scale (librosa ``htk=False``): linear below 1 kHz, logarithmic above."""
     hz = np.asarray(hz, dtype=np.float64)
     f_sp = 200.0 / 3.0
@@ -244,10 +244,12 @@ class StreamingMfcc:
 
     @property
     def samples_pushed(self) -> int:
+        """Audio samples pushed since the stream started."""
         return self._n
 
     @property
     def frames_emitted(self) -> int:
+        """MFCC frames released since the stream started."""
         return self._t
 
     def _emit(self, last_frame_exclusive: int) -> np.ndarray:

@@ -1,6 +1,6 @@
 """ONNX models with their JSON cards, and the streaming regressor stage.
 
-A model ships as ``NAME.onnx`` with ``NAME.json`` beside it (COMMON.md, "Model files and
+A model ships as ``NAME.onnx`` with ``NAME.json`` beside it (models/README.md, "Model
 cards"). The ONNX graph works on normalised data; the card carries the normalisation and the
 shape facts (context for the regressor, window/hop/keep for the post-filter). Loading checks
 that the card, the graph and the pipeline config agree, so a wrong or missing model stops the
@@ -344,6 +344,7 @@ class RegressorStage:
 
     @property
     def frames_emitted(self) -> int:
+        """Motion frames released since the stream started."""
         return self._n_out
 
     def _normalise(self, chunk: np.ndarray) -> np.ndarray:

@@ -2,7 +2,7 @@
 
 The neck is a serial chain: pan turns about the base's vertical axis, tilt about the lateral
 axis carried by pan, roll about the frontal axis carried by tilt. In the head frame of
-DESIGN.md (x lateral = pitch, y vertical = yaw, z frontal = roll) the chain's orientation is
+docs/design.md (x lateral = pitch, y vertical = yaw, z frontal = roll) the chain's orientation is
 
     R = R_y(pan) @ R_x(tilt) @ R_z(roll),
 
@@ -43,7 +43,6 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from headsync.controller.config import MappingConfig
 from headsync.core.joints import JOINT_ORDER
@@ -90,7 +89,39 @@ def rotvec_to_joints(rotvec: np.ndarray) -> np.ndarray:
     r = np.asarray(rotvec, dtype=float).reshape(-1, 3)
     if len(r) == 0:
         return np.empty((0, 3))
-    return Rotation.from_rotvec(r).as_euler(EULER_SEQUENCE)
+    # numpy, not scipy's Rotation: importing scipy.spatial costs about 0.3 s of every
+    # `headsync predict`/`run` start. Same result as Rotation.from_rotvec(r).as_euler("YXZ")
+    # to float rounding (tests/unit/test_mapping.py compares them). Unit quaternion first, with
+    # the series of sin(t/2)/t near zero as scipy uses:
+    theta = np.linalg.norm(r, axis=1)
+    small = theta < 1e-3
+    t2 = theta * theta
+    with np.errstate(invalid="ignore", divide="ignore"):
+        scale = np.where(small, 0.5 - t2 / 48.0 + t2 * t2 / 3840.0,
+                         np.sin(0.5 * theta) / np.where(small, 1.0, theta))
+    x, y, z = (r * scale[:, None]).T
+    w = np.cos(0.5 * theta)
+    # Entries of R = R_y(pan) R_x(tilt) R_z(roll) that the decomposition reads:
+    # R02 = sin(pan) cos(tilt), R22 = cos(pan) cos(tilt), R12 = -sin(tilt),
+    # R10 = cos(tilt) sin(roll), R11 = cos(tilt) cos(roll).
+    r02 = 2.0 * (x * z + w * y)
+    r22 = 1.0 - 2.0 * (x * x + y * y)
+    r12 = 2.0 * (y * z - w * x)
+    r10 = 2.0 * (x * y + w * z)
+    r11 = 1.0 - 2.0 * (x * x + z * z)
+    cos_tilt = np.hypot(r10, r11)
+    tilt = np.arctan2(-r12, cos_tilt) + 0.0  # + 0.0: no -0.0 at rest (it prints as "-0")
+    pan = np.arctan2(r02, r22)
+    roll = np.arctan2(r10, r11)
+    # Gimbal lock (tilt at +-90 deg, far outside any neck's range): like scipy, roll = 0 and
+    # the whole turn about the vertical goes to pan (R00 = cos(pan), R20 = -sin(pan)).
+    lock = cos_tilt < 1e-9
+    if lock.any():
+        r00 = 1.0 - 2.0 * (y * y + z * z)
+        r20 = 2.0 * (x * z - w * y)
+        pan = np.where(lock, np.arctan2(-r20, r00), pan)
+        roll = np.where(lock, 0.0, roll)
+    return np.stack([pan, tilt, roll], axis=1)
 
 
 def joints_to_rotvec(joints: np.ndarray) -> np.ndarray:
@@ -98,6 +129,9 @@ def joints_to_rotvec(joints: np.ndarray) -> np.ndarray:
     j = np.asarray(joints, dtype=float).reshape(-1, 3)
     if len(j) == 0:
         return np.empty((0, 3))
+    # Not on the real-time path (sim analysis, tests): scipy's import cost is paid only here.
+    from scipy.spatial.transform import Rotation
+
     return Rotation.from_euler(EULER_SEQUENCE, j).as_rotvec()
 
 

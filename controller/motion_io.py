@@ -1,4 +1,4 @@
-"""Motion files: the fixed motion CSV of DESIGN.md (``time,rx,ry,rz``) and OpenFace CSVs.
+"""Motion files: the fixed motion CSV (``time,rx,ry,rz``) and OpenFace CSVs.
 
 Everything inside headsync is 100 Hz rotation vectors in radians, shape (n, 3), columns
 rx (pitch), ry (yaw), rz (roll). Readers accept any constant rate and resample to 100 Hz.
@@ -12,8 +12,6 @@ import math
 from pathlib import Path
 
 import numpy as np
-from scipy.signal import resample_poly
-from scipy.spatial.transform import Rotation
 
 from headsync.core.errors import InputError
 from headsync.core.rates import FRAME_RATE_HZ
@@ -114,6 +112,9 @@ def resample_to_frame_rate(x: np.ndarray, fs: float) -> np.ndarray:
         return np.asarray(x, dtype=float)
     from fractions import Fraction
 
+    # scipy.signal costs about 0.8 s to import; writers (headsync predict) never need it.
+    from scipy.signal import resample_poly
+
     ratio = Fraction(FRAME_RATE_HZ / fs).limit_denominator(1000)
     log.info("resampling motion from %.4g Hz to %d Hz (x %s)", fs, FRAME_RATE_HZ, ratio)
     return resample_poly(np.asarray(x, float), ratio.numerator, ratio.denominator, axis=0,
@@ -156,6 +157,8 @@ def read_openface_csv(path: str | Path) -> np.ndarray:
         idx = np.arange(len(euler))
         for k in range(3):
             euler[~ok, k] = np.interp(idx[~ok], idx[ok], euler[ok, k])
+    from scipy.spatial.transform import Rotation
+
     rotvec = Rotation.from_euler("XYZ", euler).as_rotvec()
     return resample_to_frame_rate(rotvec, fs)
 

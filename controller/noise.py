@@ -8,6 +8,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 NOISE_KINDS = ("dropout", "gaussian")
@@ -39,7 +41,7 @@ def gaussian_noise(motion: np.ndarray, rng: np.random.Generator, sigma: float = 
     return motion + rng.normal(0.0, sigma, size=motion.shape) * scale
 
 
-def add_noise(kind: str, motion: np.ndarray, seed: int, **params: float) -> np.ndarray:
+def add_noise(kind: str, motion: np.ndarray, seed: int, **params: Any) -> np.ndarray:
     """Dispatch on ``kind`` ("dropout" or "gaussian") with a seeded generator."""
     rng = np.random.default_rng(seed)
     if kind == "dropout":

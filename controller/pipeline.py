@@ -17,7 +17,7 @@ Look-ahead: :meth:`Pipeline.lookahead_breakdown` gives each stage's algorithmic 
 ms (MFCC window past the frame centre, regressor future context, filter window) and
 :attr:`Pipeline.lookahead_ms` their sum; the mapper adds none.
 
-:func:`predict_wav` runs the same streaming objects over a WAV file as fast as possible.
+:func:`predict_wav` runs the same streaming objects over an audio file as fast as possible.
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from headsync.controller.audio.ingest import read_conditioned
 from headsync.controller.config import MODES
 from headsync.controller.features import StreamingMfcc
 from headsync.controller.filters import make_filter
@@ -81,6 +82,7 @@ class Frames:
 
     @staticmethod
     def empty() -> Frames:
+        """A zero-length :class:`Frames` (what a push returns when nothing is ready)."""
         z3 = np.zeros((0, 3))
         return Frames(np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.float32),
                       np.zeros(0, bool), z3, z3, z3)
@@ -292,6 +294,8 @@ class Pipeline:
                 self._audio_wait.append(x)
                 self._audio_waiting += len(x)
             needed = self.samples_for_next_output()
+            if needed is None:  # cannot happen: the filter batches (need_fn is set)
+                raise RuntimeError("samples_for_next_output() is None for a batching filter")
             if self.mfcc.samples_pushed + self._audio_waiting < needed:
                 if self.timing:
                     self._tick("mfcc", t0)
@@ -386,33 +390,19 @@ def build_pipeline(config: PipelineConfig, mode: str | None = None, *,
     return pipeline
 
 
-# --- WAV files ------------------------------------------------------------------------------
+# --- audio files -----------------------------------------------------------------------------
 
-
-def read_wav(path: str | Path) -> np.ndarray:
-    """A WAV file as 16 kHz mono float32, conditioned as ``headsync run`` conditions it.
-
-    Reading, resampling and down-mixing are :func:`controller.audio.load_wav`; the input
-    conditioning (NaN/inf -> 0, clipping, DC blocker) is the offline twin of what a
-    :class:`~controller.audio.WavSource` applies block by block, so ``predict`` and ``run``
-    see the same samples.
-
-    Raises:
-        InputError: the file is missing, truncated, not a WAV or holds no samples.
-    """
-    from headsync.controller.audio import condition, load_wav
-
-    audio, _ = load_wav(path)
-    samples, _ = condition(audio, name=Path(path).name)
-    return samples
+# The pipeline's input is the ingest's: an audio file read, downmixed, resampled and
+# conditioned exactly as ``headsync run`` conditions its source.
+read_wav = read_conditioned
 
 
 def run_wav(path: str | Path, config: PipelineConfig, mode: str | None = None,
             filter_method: str | None = None, profile: RobotProfile | None = None) -> Frames:
-    """Run the streaming pipeline over a WAV file as fast as possible; all frames out.
+    """Run the streaming pipeline over an audio file as fast as possible; all frames out.
 
     Raises:
-        InputError: bad WAV, model or config.
+        InputError: bad audio file (WAV, FLAC, OGG, MP3), model or config.
     """
     audio = read_wav(path)
     pipeline = build_pipeline(config, mode, filter_method=filter_method, profile=profile)
@@ -421,12 +411,12 @@ def run_wav(path: str | Path, config: PipelineConfig, mode: str | None = None,
 
 def predict_wav(path: str | Path, config: PipelineConfig, mode: str | None = None,
                 filter_method: str | None = None) -> np.ndarray:
-    """Filtered head motion (n, 3) rotation vectors at 100 Hz for a WAV file.
+    """Filtered head motion (n, 3) rotation vectors at 100 Hz for an audio file.
 
     n = 1 + samples // 160, frame t at time t / 100 s (the motion CSV convention).
 
     Raises:
-        InputError: bad WAV, model or config.
+        InputError: bad audio file (WAV, FLAC, OGG, MP3), model or config.
     """
     return run_wav(path, config, mode, filter_method).filtered
 

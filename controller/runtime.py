@@ -35,7 +35,7 @@ Safety: start-up ramps from the current pose to neutral (``runtime.ramp_s``) bef
 starts; SIGINT, SIGTERM, the end of the input, ``--duration`` and any failure (pipeline,
 audio device, driver) ramp back to neutral and call ``driver.stop()``; telemetry and the
 summary are written in every case. Failures are re-raised as
-:class:`~controller.errors.RuntimeFailure` (exit 1).
+:class:`~headsync.core.errors.RuntimeFailure` (exit 1).
 """
 
 from __future__ import annotations
@@ -77,7 +77,10 @@ STATUS_WINDOW_FRAMES = 300
 class MotionPipeline(Protocol):
     """What the runtime needs from the pipeline (:class:`controller.pipeline.Pipeline`)."""
 
-    lookahead_ms: float
+    @property
+    def lookahead_ms(self) -> float:
+        """Look-ahead of the whole pipeline in ms (read only: Pipeline computes it)."""
+        ...
 
     def lookahead_breakdown(self) -> dict[str, float]:
         """Look-ahead of each stage in ms."""
@@ -134,6 +137,7 @@ class AudioFeeder:
         self._thread = threading.Thread(target=self._run, name="headsync-audio", daemon=True)
 
     def start(self) -> None:
+        """Start the background thread that reads the source into the queue."""
         self._thread.start()
 
     def _run(self) -> None:
@@ -676,9 +680,12 @@ class Runtime:
         }
 
     def _write_summary(self) -> None:
+        path = self.summary_path
+        if path is None:  # no --summary-json
+            return
         try:
-            self.summary_path.parent.mkdir(parents=True, exist_ok=True)
-            self.summary_path.write_text(json.dumps(self.summary, indent=2) + "\n")
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps(self.summary, indent=2) + "\n")
         except OSError as exc:
             log.error("cannot write the summary %s: %s", self.summary_path, exc.strerror)
 

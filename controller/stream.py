@@ -31,6 +31,10 @@ class Stage(Protocol):
         """Return the remaining output at the end of the stream and reset."""
         ...
 
+    def offline(self, x: np.ndarray) -> np.ndarray:
+        """Process a whole array ``x`` (n, d_in) at once; equals streaming it in any chunks."""
+        ...
+
 
 def run_stream(stage: Stage, chunks: Iterable[np.ndarray]) -> np.ndarray:
     """Push every chunk through ``stage``, flush, and concatenate the outputs."""
@@ -63,12 +67,18 @@ class Chain:
         self.latency_frames = sum(s.latency_frames for s in stages)
 
     def push(self, chunk: np.ndarray) -> np.ndarray:
+        """Feed ``chunk`` through every stage in order and return what the last one emits."""
         for stage in self.stages:
             chunk = stage.push(chunk)
         return chunk
 
     def flush(self) -> np.ndarray:
-        out = None
+        """Flush the stages in order, pushing each one's tail through the ones after it.
+
+        Raises:
+            ValueError: if the chain has no stages (there is nothing to flush).
+        """
+        out: np.ndarray | None = None
         for stage in self.stages:
             if out is None:
                 out = stage.flush()
@@ -76,4 +86,12 @@ class Chain:
                 tail = stage.push(out)
                 rest = stage.flush()
                 out = np.concatenate([tail, rest], axis=0) if len(tail) or len(rest) else tail
+        if out is None:
+            raise ValueError("cannot flush an empty Chain: it has no stages")
         return out
+
+    def offline(self, x: np.ndarray) -> np.ndarray:
+        """Run each stage's offline twin over ``x`` in series."""
+        for stage in self.stages:
+            x = stage.offline(x)
+        return x

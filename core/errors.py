@@ -1,4 +1,4 @@
-"""Errors that map onto the CLI's exit codes (DESIGN.md: 2 = bad input/config, 1 = runtime)."""
+"""Errors that map onto the CLI's exit codes (docs/design.md: 2 = bad input/config, 1 = runtime)."""
 
 
 class InputError(ValueError):

@@ -16,6 +16,7 @@ from headsync.core.settings import field, from_dict, load_toml
 
 @dataclass(frozen=True)
 class JointProfile:
+    """One joint's servo: bus ID, model, direction, zero offset and limits."""
     id: int = field(range=(0, 252))
     model: str = field(choices=SERVO_MODELS)
     direction: int = field(1, choices=(1, -1))
@@ -42,6 +43,7 @@ class JointProfile:
 
 @dataclass(frozen=True)
 class RobotProfile:
+    """A robot head: serial port and bus settings, fault policy and its three joints."""
     name: str
     port: str = "/dev/ttyUSB0"
     baud_rate: int = field(1_000_000, choices=(9600, 57600, 115200, 1_000_000, 2_000_000,
@@ -70,6 +72,7 @@ class RobotProfile:
             raise ValueError(f"watchdog_ms = {self.watchdog_ms} must be a multiple of 20")
 
     def joint(self, name: str) -> JointProfile:
+        """The profile of joint ``name`` (one of ``JOINT_ORDER``)."""
         return self.joints[name]
 
 

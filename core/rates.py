@@ -49,12 +49,15 @@ class Rates:
 
     @property
     def hop_samples(self) -> int:
+        """Audio samples per feature hop."""
         return round(self.sample_rate_hz * self.hop_ms / 1000.0)
 
     @property
     def win_samples(self) -> int:
+        """Audio samples per feature analysis window."""
         return round(self.sample_rate_hz * self.win_ms / 1000.0)
 
     @property
     def physics_steps_per_tick(self) -> int:
+        """Physics steps per control tick."""
         return round(1.0 / self.control_rate_hz / self.physics_timestep_s)

@@ -12,6 +12,12 @@ returns (the goal the driver then sends, and reports back as "actually sent"):
   computation is broken) and the last safe goal is held.
 
 All arithmetic is in radians at the joint; the driver converts to ticks afterwards.
+
+Every head driver uses it the same way: build it with :meth:`SafetyEnvelope.from_profile`
+(the profile and the control period), :meth:`~SafetyEnvelope.reset` it to the pose the head
+reports at start-up, then pass each target through :meth:`~SafetyEnvelope.apply` with the
+time of that goal and send (and return) ``result.sent``. A hardware driver gives monotonic
+time; a simulated head gives its simulated time, so it stays deterministic.
 """
 
 from __future__ import annotations
@@ -33,6 +39,11 @@ class EnvelopeResult:
     sent: np.ndarray
     rejected: bool = False
     clamped: bool = False
+
+    @property
+    def limited(self) -> bool:
+        """Whether the goal sent differs from the target asked for (rejected or clamped)."""
+        return self.rejected or self.clamped
 
 
 class SafetyEnvelope:
@@ -67,7 +78,7 @@ class SafetyEnvelope:
 
     @classmethod
     def from_profile(cls, profile, tick_s: float) -> SafetyEnvelope:
-        """Build the envelope from a :class:`controller.config.RobotProfile`."""
+        """Build the envelope from a :class:`headsync.core.profile.RobotProfile`."""
         joints = [profile.joint(name) for name in JOINT_ORDER]
         return cls(np.array([j.min_rad for j in joints]), np.array([j.max_rad for j in joints]),
                    np.array([j.max_velocity_rad_s for j in joints]), tick_s)

@@ -53,7 +53,7 @@ def _convert(value: Any, tp: Any, where: str) -> Any:
             except ConfigError as exc:
                 errors.append(str(exc))
         raise ConfigError(errors[0] if errors else f"{where}: invalid value {value!r}")
-    if dataclasses.is_dataclass(tp):
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):  # a dataclass type, never an instance
         if not isinstance(value, dict):
             raise ConfigError(f"{where}: expected a table, got {type(value).__name__}")
         return _build(tp, value, where)
@@ -95,7 +95,9 @@ def _convert(value: Any, tp: Any, where: str) -> Any:
 
 def _build(cls: type[T], table: dict, where: str) -> T:
     hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls)}
+    # cast: T is any dataclass type here, which the TypeVar cannot say without typeshed's
+    # private DataclassInstance.
+    fields = {f.name: f for f in dataclasses.fields(typing.cast(Any, cls))}
     unknown = sorted(set(table) - set(fields))
     if unknown:
         prefix = f"{where}." if where else ""

@@ -22,7 +22,7 @@ What this layer adds to the SDK, and why:
   the ID, instruction 0x55, CRC and the data length must match what was asked;
 - EEPROM writes refused while torque is on (the servo would answer with an Access Error), and
   a :meth:`DynamixelBus.torque_disabled` context manager for doing them properly;
-- the USB adapter's latency timer checked on open (DESIGN.md: FTDI/U2D2 default 16 ms).
+- the USB adapter's latency timer checked on open (FTDI/U2D2 default 16 ms; docs/design.md).
 """
 
 from __future__ import annotations
@@ -40,19 +40,25 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from headsync.core.errors import RuntimeFailure
+from headsync.firmware_bridge.protocol import (
+    ALERT_BIT,
+    BROADCAST_ID,
+    STATUS_OVERHEAD,
+    SYNC_READ_OVERHEAD,
+    ErrorCode,
+    Instruction,
+)
 from headsync.firmware_bridge.tables import Reg, Register, register
 
 log = logging.getLogger(__name__)
 
-# Status error byte (Protocol 2.0 status packet): bit 7 is the hardware alert, bits 0-6 the
-# error number (DESIGN.md "Dynamixel facts"). The alert is not a failure of the instruction.
-ALERT_BIT = 0x80
-ERROR_NAMES = {1: "result fail", 2: "instruction error", 3: "CRC error", 4: "data range error",
-               5: "data length error", 6: "data limit error", 7: "access error"}
-BROADCAST_ID = 0xFE
-# A status packet is header(4) + id + length(2) + instruction + error + params + CRC(2).
-STATUS_OVERHEAD = 11
-SYNC_READ_OVERHEAD = 14      # instruction packet of a sync read, plus one byte per id
+# Status error byte (Protocol 2.0 status packet): bit 7 is the hardware alert (ALERT_BIT),
+# bits 0-6 the error number (docs/design.md, "Hardware facts"). The alert is not a failure of
+# the instruction.
+ERROR_NAMES = {ErrorCode.RESULT_FAIL: "result fail", ErrorCode.INSTRUCTION: "instruction error",
+               ErrorCode.CRC: "CRC error", ErrorCode.DATA_RANGE: "data range error",
+               ErrorCode.DATA_LENGTH: "data length error",
+               ErrorCode.DATA_LIMIT: "data limit error", ErrorCode.ACCESS: "access error"}
 SYSFS_USB_SERIAL = Path("/sys/bus/usb-serial/devices")
 # What a vanished port raises: pyserial's SerialException is an OSError, but its input flush
 # (the SDK's clearPort) lets termios.error through, which is not.
@@ -61,9 +67,6 @@ PORT_ERRORS = (OSError, termios.error)
 # covers the servo's processing and, on a virtual bus, the emulator thread being scheduled.
 # The default of DynamixelBus(reply_margin_ms=...); a profile's `reply_margin_ms` overrides it.
 REPLY_MARGIN_MS = 8.0
-# Protocol 2.0 instruction codes sent here through the SDK's txPacket, and the status code.
-INST_PING, INST_READ, INST_WRITE, INST_REBOOT = 0x01, 0x02, 0x03, 0x08
-INST_STATUS = 0x55
 
 
 class PortHandlerLike(Protocol):
@@ -131,8 +134,12 @@ class EepromLockedError(BusError):
 
 
 @dataclass
-class BusStats:
-    """Counters of the wire: what went out, what came back, what was missing."""
+class HostBusStats:
+    """The host's counters of the wire: what went out, what came back, what was missing.
+
+    The host's view of one :class:`DynamixelBus`; the emulated servos' side of a virtual bus
+    counts its own packets in :class:`headsync.firmware_bridge.virtual_bus.EmulatedBusStats`.
+    """
 
     sync_writes: int = 0
     sync_reads: int = 0
@@ -194,7 +201,7 @@ class DynamixelBus:
         self.baud = baud
         self.max_retries = max_retries
         self.reply_margin_ms = float(reply_margin_ms)
-        self.stats = BusStats()
+        self.stats = HostBusStats()
         self.lock = threading.RLock()
         self.latency_ms = 0
         self.sysfs = Path(sysfs)
@@ -363,7 +370,7 @@ class DynamixelBus:
             dxl_id, error = rx[4], rx[8]
             n_data = (rx[5] | rx[6] << 8) - 4    # length counts instruction, error and CRC
             want = pending.get(dxl_id)
-            if rx[7] != INST_STATUS or want is None or \
+            if rx[7] != Instruction.STATUS or want is None or \
                     not (n_data == want or (error & ~ALERT_BIT and n_data == 0)):
                 self.stats.stale += 1
                 log.debug("discarded a status packet of ID %d with %d data bytes (waiting "
@@ -399,7 +406,7 @@ class DynamixelBus:
             CommunicationError: No answer (after the retries, if ``retries``).
         """
         def call() -> int:
-            params, result, error = self._transact(dxl_id, INST_PING, [], 3)
+            params, result, error = self._transact(dxl_id, Instruction.PING, [], 3)
             self._check("ping", dxl_id, result, error)
             return params[0] | params[1] << 8
 
@@ -425,7 +432,7 @@ class DynamixelBus:
         """Read one register (acknowledged, retried)."""
         def call() -> int:
             params = [reg.address & 0xFF, reg.address >> 8, reg.size & 0xFF, reg.size >> 8]
-            data, result, error = self._transact(dxl_id, INST_READ, params, reg.size)
+            data, result, error = self._transact(dxl_id, Instruction.READ, params, reg.size)
             self._check(f"read {reg.name}", dxl_id, result, error)
             return reg.decode(data)
 
@@ -447,7 +454,7 @@ class DynamixelBus:
 
         def call() -> None:
             params = [reg.address & 0xFF, reg.address >> 8, *data]
-            _, result, error = self._transact(dxl_id, INST_WRITE, params, 0)
+            _, result, error = self._transact(dxl_id, Instruction.WRITE, params, 0)
             self._check(f"write {reg.name} = {value}", dxl_id, result, error)
 
         self._retry(f"write {reg.name}", dxl_id, call)
@@ -492,7 +499,7 @@ class DynamixelBus:
     def reboot(self, dxl_id: int) -> None:
         """Send the Reboot instruction (clears a hardware error; torque comes back off)."""
         def call() -> None:
-            _, result, error = self._transact(dxl_id, INST_REBOOT, [], 0)
+            _, result, error = self._transact(dxl_id, Instruction.REBOOT, [], 0)
             self._check("reboot", dxl_id, result, error)
 
         self._retry("reboot", dxl_id, call)

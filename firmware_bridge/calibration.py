@@ -1,15 +1,18 @@
 """Calibration: from recorded servo positions to profile values, written safely.
 
-This module holds no user interaction (that is ``commands_servo``): it turns the positions a
-person recorded with the head limp (neutral pose, then each joint at its minimum and maximum)
-into ``zero_offset_rad``, ``min_rad``, ``max_rad`` and ``neutral_rad`` per joint, refuses
-limits that are inverted or too narrow, and rewrites the profile file atomically, keeping a
-backup and every comment of the original.
+This module holds no user interaction (that is ``headsync.controller.commands.servo_cmd``):
+it turns the positions a person recorded with the head limp (neutral pose, then each joint at
+its minimum and maximum) into ``zero_offset_rad``, ``min_rad``, ``max_rad`` and
+``neutral_rad`` per joint, refuses limits that are inverted or too narrow, and writes the
+calibrated profile (every comment of the original kept) atomically to the user's own file,
+by default in the per-user config folder, keeping a backup of a file it replaces. It never
+writes into the installed package: a shipped profile is a template shared by every user and
+replaced by the next upgrade.
 
 Frames: the positions are the servos' *reported* angles (radians from tick 2048) with the
-profile's Drive Mode already applied, as :mod:`firmware_bridge.driver` defines them. Joint 0
-is the neutral pose, so ``neutral_rad`` becomes 0 and the shaft angle at neutral becomes the
-zero offset (``zero = direction * reported``).
+profile's Drive Mode already applied, as :mod:`firmware_bridge.head_joints` defines them.
+Joint 0 is the neutral pose, so ``neutral_rad`` becomes 0 and the shaft angle at neutral
+becomes the zero offset (``zero = direction * reported``).
 """
 
 from __future__ import annotations
@@ -18,8 +21,8 @@ import contextlib
 import math
 import os
 import re
+import secrets
 import shutil
-import tempfile
 import time
 import tomllib
 from dataclasses import dataclass
@@ -28,6 +31,7 @@ from pathlib import Path
 from headsync.core.errors import InputError
 from headsync.core.joints import JOINT_ORDER
 from headsync.core.profile import RobotProfile
+from headsync.core.resources import SHIPPED_PACKAGES, package_dir, user_config_dir
 from headsync.core.settings import from_dict, load_toml
 
 CALIBRATED_KEYS = ("zero_offset_rad", "min_rad", "max_rad", "neutral_rad")
@@ -151,45 +155,118 @@ def render_profile(text: str, values: dict[str, JointCalibration]) -> str:
     return text_out
 
 
-def write_profile(path: str | Path, values: dict[str, JointCalibration]) -> Path:
-    """Rewrite the profile at ``path`` with ``values``: validated, atomic, with a backup.
+def default_output_path(profile_path: str | Path) -> Path:
+    """Where a calibration of ``profile_path`` goes unless told otherwise.
 
-    The new text is checked by loading it as a profile before anything is replaced; it is
-    written to a temporary file in the same folder, flushed to disk, and renamed over the
-    original (a crash leaves either the old or the new file, never half of one). The original
-    is first copied to ``<name>.<timestamp>.bak``.
+    Args:
+        profile_path: The profile calibrated (shipped or the user's own).
 
     Returns:
-        The backup's path.
+        ``user_config_dir() / "robots" / <its file name>``.
+    """
+    return user_config_dir() / "robots" / Path(profile_path).name
+
+
+def resolve_destination(dest: str | Path) -> Path:
+    """The file a profile write to ``dest`` replaces: ``dest`` with symlinks followed.
+
+    Checked before anything is written (the calibrate command calls it before the person
+    starts moving the head).
+
+    Args:
+        dest: The path the user named (may be a symlink, need not exist).
+
+    Returns:
+        The absolute path of the file that will be (re)written.
 
     Raises:
-        InputError: The result would not be a valid profile (nothing is written).
+        InputError: The file is inside the installed package's data folders.
+    """
+    target = Path(dest).expanduser().resolve()
+    for name in SHIPPED_PACKAGES:
+        try:
+            folder = package_dir(name).resolve()
+        except FileNotFoundError:
+            continue
+        if target.is_relative_to(folder):
+            linked = Path(os.path.abspath(Path(dest).expanduser())) != target
+            where = f"{dest} (a link to {target})" if linked else str(dest)
+            raise InputError(
+                f"{where}: inside the installed headsync package ({folder}), which is "
+                "never modified; write the calibrated profile to your own file, e.g. in "
+                f"{user_config_dir() / 'robots'}")
+    return target
+
+
+def write_profile(path: str | Path, values: dict[str, JointCalibration],
+                  dest: str | Path | None = None) -> Path | None:
+    """Write the profile at ``path`` with ``values`` to ``dest``: validated, atomic, backed up.
+
+    The new text is checked by loading it as a profile before anything is written. If
+    ``dest`` is a symlink, the file it points to is written and the link kept. The text goes
+    to a temporary file in the destination's folder, flushed to disk, and is renamed over the
+    destination (a crash leaves either the old or the new file, never half of one). A file
+    being replaced is first copied to ``<name>.<timestamp>.bak`` beside it.
+
+    Args:
+        path: The profile calibrated (read only, unless it is also ``dest``).
+        values: The calibrated values per joint.
+        dest: Where to write; default ``path`` itself.
+
+    Returns:
+        The backup's path, or None when the destination did not exist.
+
+    Raises:
+        InputError: The result would not be a valid profile, or the destination is inside
+            the installed package (nothing is written).
     """
     path = Path(path)
-    text = path.read_text()
-    new_text = render_profile(text, values)
+    target = resolve_destination(path if dest is None else dest)
+    new_text = render_profile(path.read_text(), values)
     try:
         from_dict(RobotProfile, tomllib.loads(new_text), str(path))
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"{path}: calibrated profile would not parse: {exc}") from None
+    target.parent.mkdir(parents=True, exist_ok=True)
+    backup = _backup(target) if target.exists() else None
+    _replace_atomically(target, new_text)
+    load_toml(target)  # a last sanity check that what is on disk reads back
+    return backup
+
+
+def _backup(target: Path) -> Path:
+    """Copy ``target`` to a ``.bak`` name beside it that no earlier backup uses."""
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    backup = path.with_name(f"{path.name}.{stamp}.bak")
+    backup = target.with_name(f"{target.name}.{stamp}.bak")
     n = 1
     while backup.exists():
-        backup = path.with_name(f"{path.name}.{stamp}-{n}.bak")
+        backup = target.with_name(f"{target.name}.{stamp}-{n}.bak")
         n += 1
-    shutil.copy2(path, backup)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    shutil.copy2(target, backup)
+    return backup
+
+
+def _replace_atomically(target: Path, text: str) -> None:
+    """Write ``text`` to a temporary file beside ``target`` and rename it over ``target``."""
+    tmp = target.with_name(f".{target.name}.{secrets.token_hex(4)}.tmp")
+    # 0o666 minus the umask, as an ordinary new file gets (mkstemp would make it 0600)
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     try:
         with os.fdopen(fd, "w") as fh:
-            fh.write(new_text)
+            fh.write(text)
             fh.flush()
             os.fsync(fh.fileno())
-        shutil.copymode(path, tmp)
-        os.replace(tmp, path)
+        if target.exists():
+            shutil.copymode(target, tmp)
+        os.replace(tmp, target)
     except BaseException:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         raise
-    load_toml(path)  # a last sanity check that what is on disk reads back
-    return backup
+    # the rename itself is durable only once the folder is flushed; not every filesystem can
+    with contextlib.suppress(OSError):
+        dir_fd = os.open(target.parent, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)

@@ -5,7 +5,7 @@ The interface (:class:`ServoPhysics`)
 The emulator (``firmware_bridge.emulator``) owns the register files and the servo firmware's
 behaviour (drive mode, homing offset, limits, watchdog, faults); a physics object owns only
 motion. It is constructed with the robot profile, ``cls(profile)``, and knows the servos by
-*index*: 0, 1, 2 = the profile's joints in the order ``controller.config.JOINT_ORDER``
+*index*: 0, 1, 2 = the profile's joints in the order ``headsync.core.joints.JOINT_ORDER``
 (pan, tilt, roll).
 
 Angles are **servo shaft angles** in radians from the servo's centre (tick 2048), in the

@@ -59,6 +59,13 @@ class ErrorCode(IntEnum):
 
 ALERT_BIT = 0x80  # "hardware alert": read Hardware Error Status(70)
 
+# Bytes of a packet around its payload, for sizing reply timeouts before a packet is parsed.
+# A status packet: header(4) + ID + length(2) + INST + error + CRC(2), then its data.
+STATUS_OVERHEAD = len(HEADER) + 1 + 2 + 1 + 1 + 2
+# A sync read instruction: header(4) + ID + length(2) + INST + address(2) + data length(2)
+# + CRC(2), then one byte per servo ID.
+SYNC_READ_OVERHEAD = len(HEADER) + 1 + 2 + 1 + 2 + 2 + 2
+
 
 def _make_crc_table() -> list[int]:
     table = []

@@ -3,7 +3,7 @@
 The register facts live in data files, one per model, each register citing its ROBOTIS
 e-manual page; this module only loads and checks them. Register names are the members of
 :class:`Reg`, so a typo is an ``AttributeError`` (and a linter warning) instead of a silent
-``KeyError`` at run time; ``tests/test_protocol.py`` checks that the enum and the data agree.
+``KeyError`` at run time; ``tests/unit/test_protocol.py`` checks that the enum and the data agree.
 
 Example:
     >>> table = control_table("XL430-W250")
@@ -12,7 +12,7 @@ Example:
     >>> rad_to_ticks(0.0)
     2048
 
-Ticks exist only inside ``firmware_bridge`` (DESIGN.md): everything outside speaks radians.
+Ticks exist only inside ``firmware_bridge`` (docs/design.md): everything outside speaks radians.
 """
 
 from __future__ import annotations

@@ -78,8 +78,12 @@ _switch_saved = 0.005
 
 
 @dataclass
-class BusStats:
-    """Counters of one bus since it started."""
+class EmulatedBusStats:
+    """The emulated servos' counters of one virtual bus since it started.
+
+    What the servo side heard and answered; the host's view of the same wire (timeouts,
+    retries, stale replies) is :class:`headsync.firmware_bridge.bus.HostBusStats`.
+    """
 
     packets: int = 0                 # valid instruction packets received
     replies: int = 0                 # status packets written
@@ -142,7 +146,7 @@ class VirtualBus:
         self.freeze_gc = freeze_gc
         self.serving_realtime = False    # whether the serving thread got SCHED_FIFO
         self._served = threading.Event()
-        self.stats = BusStats()
+        self.stats = EmulatedBusStats()
         self.faults = Faults()
         self.errors: list[tuple[float, int, ErrorCode, str]] = []
         self._rng = random.Random(seed)

@@ -1,13 +1,15 @@
-"""The MuJoCo head as a :class:`controller.driver.HeadDriver`, in-process.
+"""The MuJoCo head as a :class:`headsync.core.head.HeadDriver`, in-process.
 
 Time advances in lockstep with the controller: each :meth:`MujocoHead.write_targets` is one
 control tick (10 ms = 5 physics steps of 2 ms). The target written in a tick reaches the servo
 one tick later, the bus delay of a real Dynamixel head (sync write at tick k, applied by the
 servo firmware while tick k+1 runs). Runs headless; deterministic for the same targets.
 
-The driver keeps the same safety envelope as the other backends: non-finite targets are
-refused (the last target is held), targets are clamped to the profile's joint limits and to
-its per-joint velocity limit per tick.
+The driver keeps the same safety envelope as the other backends
+(:class:`headsync.core.safety.SafetyEnvelope`): non-finite targets are refused (the last
+target is held), targets are clamped to the profile's joint limits and to its per-joint
+velocity limit. The envelope is timed by simulated time (``ticks * tick_s``), not the wall
+clock, so a run is deterministic for the same targets however fast the host computes it.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import numpy as np
 
 from headsync.core.errors import RuntimeFailure
 from headsync.core.head import JOINT_ORDER, DriverStats, JointState
+from headsync.core.safety import SafetyEnvelope
 from headsync.sim.head_model import joint_ids, load_model, servo_spec
 
 if TYPE_CHECKING:
@@ -59,22 +62,19 @@ class MujocoHead:
         self.steps_per_tick = rates.physics_steps_per_tick
         self.tick_s = 1.0 / rates.control_rate_hz
         self._qadr, self._dadr, self._act = joint_ids(self.model)
+        self.envelope = SafetyEnvelope.from_profile(profile, self.tick_s)
         joints = [profile.joint(n) for n in JOINT_ORDER]
-        self.lower = np.array([j.min_rad for j in joints])
-        self.upper = np.array([j.max_rad for j in joints])
         self.neutral = np.array([j.neutral_rad for j in joints])
-        self.max_step = np.array([j.max_velocity_rad_s for j in joints]) * self.tick_s
         self._stall = np.array([servo_spec(j.model).stall_torque_nm for j in joints])
         self._voltage = np.array([NOMINAL_V[j.model] for j in joints])
         pose = self.neutral if initial_pose is None else np.asarray(initial_pose, dtype=float)
         if pose.shape != (3,) or not np.all(np.isfinite(pose)):
             raise ValueError(f"initial_pose must be 3 finite angles, got {pose!r}")
-        self._initial = np.clip(pose, self.lower, self.upper)
+        self._initial = self.envelope.reset(pose)  # clipped into the joint limits
         self._gain = self.model.actuator_gainprm[self._act, 0].copy()
         self._bias = self.model.actuator_biasprm[self._act, :3].copy()
         self.bus_delay_ticks = int(bus_delay_ticks)
         self._pipe: deque[np.ndarray] = deque()
-        self._sent = self._initial.copy()
         self.started = False
         self.stopped = False
         self.ticks = 0
@@ -88,13 +88,16 @@ class MujocoHead:
         self.data.ctrl[self._act] = self._initial
         self._set_torque(True)
         mujoco.mj_forward(self.model, self.data)
-        self._sent = self._initial.copy()
+        # No time yet: the first write is credited with one full tick, as every later one.
+        self.envelope.reset(self._initial)
         self._pipe = deque([self._initial.copy()] * self.bus_delay_ticks)
         self.started, self.stopped, self.ticks = True, False, 0
         return self._state()
 
     def write_targets(self, targets_rad: np.ndarray) -> np.ndarray:
-        """Clamp, queue for the bus delay and run one control tick of physics.
+        """Limit by the safety envelope, queue for the bus delay and run one control tick.
+
+        ``stats.rejected_targets`` counts the targets the envelope refused or clamped.
 
         Returns:
             The targets actually sent (after clamping), shape (3,).
@@ -102,19 +105,14 @@ class MujocoHead:
         Raises:
             RuntimeFailure: called before :meth:`start` or after :meth:`stop`, or the
                 simulation became unstable.
+            ValueError: ``targets_rad`` does not hold exactly three values.
         """
         if not self.started or self.stopped:
             raise RuntimeFailure("mujoco head: write_targets called while not started")
-        targets = np.asarray(targets_rad, dtype=float).reshape(3)
-        if not np.all(np.isfinite(targets)):
+        res = self.envelope.apply(targets_rad, self.ticks * self.tick_s)
+        if res.limited:
             self.stats.rejected_targets += 1
-            sent = self._sent.copy()
-        else:
-            clamped = np.clip(targets, self.lower, self.upper)
-            sent = self._sent + np.clip(clamped - self._sent, -self.max_step, self.max_step)
-            if not np.allclose(sent, targets, atol=1e-12):
-                self.stats.rejected_targets += 1
-        self._sent = sent
+        sent = res.sent
         self.stats.writes += 1
         self._pipe.append(sent.copy())
         self.advance(1)

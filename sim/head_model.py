@@ -129,7 +129,7 @@ def load_model(profile: RobotProfile | None = None, scene: Path = SCENE_XML) -> 
     model = mujoco.MjModel.from_xml_string(Path(scene).read_text(), assets=assets)
     if abs(model.opt.timestep - PHYSICS_TIMESTEP_S) > 1e-12:
         raise ValueError(f"{scene}: timestep {model.opt.timestep} s, expected "
-                         f"{PHYSICS_TIMESTEP_S} s (controller.rates)")
+                         f"{PHYSICS_TIMESTEP_S} s (headsync.core.rates)")
     Rates(physics_timestep_s=float(model.opt.timestep))  # must divide the control tick
     return model
 

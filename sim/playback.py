@@ -22,7 +22,7 @@ import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -185,7 +185,7 @@ def head_metrics(run: HeadRun, profile: RobotProfile, fs: float = FRAME_RATE_HZ)
         joints[name]["sparc_commanded"] = windowed_sparc(cmd_speed[:, j], fs)
     head_speed = angular_speed(joints_to_rotvec(run.positions), fs)
     lag_ms = float(np.mean([joints[n]["lag_ms"] for n in JOINT_ORDER]))
-    latency = {"bus_delay_ms": 1000.0 / FRAME_RATE_HZ, "servo_lag_ms": lag_ms}
+    latency: dict[str, Any] = {"bus_delay_ms": 1000.0 / FRAME_RATE_HZ, "servo_lag_ms": lag_ms}
     if run.lookahead_ms is not None:
         latency["pipeline_lookahead_ms"] = float(run.lookahead_ms)
         latency["stages_ms"] = run.lookahead_breakdown
@@ -193,7 +193,7 @@ def head_metrics(run: HeadRun, profile: RobotProfile, fs: float = FRAME_RATE_HZ)
             else float(run.lookahead_ms)
         latency["presentation_delay_ms"] = float(delay)
         # live microphone: the target is written one presentation delay after the audio was
-        # captured, and the head follows it one servo lag later (tests/test_sim_latency.py)
+        # captured, and the head follows it one servo lag later (tests/system/test_sim_latency.py)
         latency["speech_to_motion_ms"] = float(delay) + lag_ms
     out = {"label": run.label, "frames": len(run.targets),
            "duration_s": len(run.targets) / fs,
@@ -344,7 +344,8 @@ def playback(input_path: str | Path, config: PipelineConfig, profile: RobotProfi
              out_dir: str | Path = "out/sim", width: int = 640, height: int = 480,
              fps: float = DEFAULT_FPS, video: bool = True, camera: str = "three_quarter",
              progress: bool = True) -> PlaybackResult:
-    """Run ``input_path`` (a .wav or a motion .csv) through the simulated head(s).
+    """Run ``input_path`` (speech: WAV, FLAC, OGG/Opus, MP3; or a motion .csv) through the
+    simulated head(s).
 
     Args:
         input_path: speech WAV or motion CSV.
@@ -367,10 +368,13 @@ def playback(input_path: str | Path, config: PipelineConfig, profile: RobotProfi
         InputError: unknown input type, bad file, filter or mode; bad video size.
         RuntimeFailure: rendering or encoding failed.
     """
+    from headsync.controller.audio.ingest import AUDIO_SUFFIXES
+
     path = Path(input_path)
     suffix = path.suffix.lower()
-    if suffix not in (".wav", ".csv"):
-        raise InputError(f"{path}: expected a speech .wav or a motion .csv")
+    if suffix not in (*AUDIO_SUFFIXES, ".csv"):
+        raise InputError(f"{path}: expected speech ({', '.join(AUDIO_SUFFIXES)}) or a motion "
+                         ".csv")
     if video and (width % 16 or height % 16 or width < 64 or height < 64):
         raise InputError(f"--width {width} --height {height}: both must be multiples of 16 "
                          "and at least 64 (H.264 macro blocks)")
@@ -380,7 +384,7 @@ def playback(input_path: str | Path, config: PipelineConfig, profile: RobotProfi
     t0 = time.perf_counter()
     audio = None
     runs: list[HeadRun] = []
-    if suffix == ".wav":
+    if suffix != ".csv":
         from headsync.controller.pipeline import read_wav
 
         audio = read_wav(path)

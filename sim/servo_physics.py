@@ -120,18 +120,21 @@ class MujocoServoPhysics:
             mujoco.mj_step(self.model, self.data, nstep=n)
             self._check()
             return
-        if self._record and self._rec_offset is None:
-            # The bus steps physics by the wall time elapsed since its last step, so wall
-            # time = simulated time + a constant: "now", less the remainder carried to the
-            # next call, is where these n steps end.
-            self._rec_offset = now - self._carry - (float(self.data.time) + n * self._h)
+        rec_offset = 0.0
+        if self._record:
+            if self._rec_offset is None:
+                # The bus steps physics by the wall time elapsed since its last step, so wall
+                # time = simulated time + a constant: "now", less the remainder carried to
+                # the next call, is where these n steps end.
+                self._rec_offset = now - self._carry - (float(self.data.time) + n * self._h)
+            rec_offset = self._rec_offset
         for _ in range(n):
             self._advance_setpoints()
             self.data.ctrl[self._act] = self._setpoint
             mujoco.mj_step(self.model, self.data)
             if self._record:
                 # every step, so the recording is the motion, not a line between packets
-                self._rec_t.append(float(self.data.time) + self._rec_offset)
+                self._rec_t.append(float(self.data.time) + rec_offset)
                 self._rec_q.append(self.data.qpos[self._qadr].copy())
         self._check()
 

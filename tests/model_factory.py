@@ -2,7 +2,7 @@
 
 The tests of inference, the post-filter and ``headsync predict`` must not depend on the
 shipped weights (they change while training improves), so they export small torch MLPs with
-``torch.onnx.export`` and write cards that follow the COMMON.md contract. Each builder returns
+``torch.onnx.export`` and write cards in the shipped card format. Each builder returns
 the model file and the torch module, so a test can compute the expected output with torch
 directly, independent of the runtime's stacking and overlap-add code.
 """

@@ -1,4 +1,5 @@
-"""Shared set-up of the simulated-head tests (tests/test_sim_*.py)."""
+"""Shared set-up of the simulated-head tests (tests/system/test_sim_*.py,
+tests/hil/test_sim_hil.py)."""
 
 from __future__ import annotations
 

@@ -1,9 +1,11 @@
-"""Audio input for the controller: microphone, WAV file and text-to-speech sources behind one
-interface (:class:`AudioSource` yielding :class:`AudioBlock`), input conditioning, resampling
-and audio-synchronous playback.
+"""Audio input for the controller: microphone, audio file and text-to-speech sources behind one
+interface (:class:`AudioSource` yielding :class:`AudioBlock`), the file ingest (read, downmix,
+resample, condition: :mod:`~headsync.controller.audio.ingest`), input conditioning,
+resampling and audio-synchronous playback.
 
-``open_input(spec)`` turns a ``--input`` value into a source: ``mic``, ``FILE.wav`` or
-``tts:TEXT`` (``tts:VOICE:TEXT`` is not parsed; use :class:`TtsSource` for a voice).
+``open_input(spec)`` turns a ``--input`` value into a source: ``mic``, an audio file (WAV,
+FLAC, OGG/Opus, MP3) or ``tts:TEXT`` (``tts:VOICE:TEXT`` is not parsed; use
+:class:`TtsSource` for a voice).
 sounddevice is imported only by the microphone and the player.
 """
 
@@ -13,7 +15,8 @@ from pathlib import Path
 
 from headsync.controller.audio.base import AudioBlock, AudioSource, ConditionedSource, SourceStats
 from headsync.controller.audio.conditioning import InputConditioner, condition
-from headsync.controller.audio.wav import WavInfo, WavSource, load_wav
+from headsync.controller.audio.ingest import AudioInfo, read_audio, read_conditioned
+from headsync.controller.audio.wav import WavSource, load_wav
 from headsync.controller.config import AudioConfig
 from headsync.core.errors import InputError
 
@@ -23,7 +26,7 @@ def open_input(spec: str, cfg: AudioConfig | None = None, realtime: bool = True,
     """Make the audio source named by a ``--input`` value.
 
     Args:
-        spec: ``"mic"`` (the configured device), ``"tts:some text"`` or a WAV path.
+        spec: ``"mic"`` (the configured device), ``"tts:some text"`` or an audio file path.
         cfg: audio settings (block length, queue, device); defaults if None.
         realtime: pace files and speech in real time (a microphone always is).
         voice: espeak-ng voice for ``tts:``.
@@ -43,9 +46,11 @@ def open_input(spec: str, cfg: AudioConfig | None = None, realtime: bool = True,
         return TtsSource(spec[4:], voice=voice, realtime=realtime, block_ms=cfg.block_ms)
     path = Path(spec)
     if not path.exists():
-        raise InputError(f"--input {spec!r}: no such file (expected mic, FILE.wav or tts:TEXT)")
+        raise InputError(f"--input {spec!r}: no such file (expected mic, an audio file "
+                         "(WAV, FLAC, OGG, MP3) or tts:TEXT)")
     return WavSource(path, realtime=realtime, block_ms=cfg.block_ms)
 
 
-__all__ = ["AudioBlock", "AudioSource", "ConditionedSource", "InputConditioner", "SourceStats",
-           "WavInfo", "WavSource", "condition", "load_wav", "open_input"]
+__all__ = ["AudioBlock", "AudioInfo", "AudioSource", "ConditionedSource", "InputConditioner",
+           "SourceStats", "WavSource", "condition", "load_wav", "open_input", "read_audio",
+           "read_conditioned"]

@@ -37,14 +37,17 @@ class AudioBlock:
 
     @property
     def n(self) -> int:
+        """Number of samples in the block."""
         return len(self.samples)
 
     @property
     def end_sample(self) -> int:
+        """Stream index one past the block's last sample."""
         return self.start_sample + len(self.samples)
 
     @property
     def duration_s(self) -> float:
+        """Length of the block in seconds at 16 kHz."""
         return len(self.samples) / SAMPLE_RATE_HZ
 
 
@@ -72,6 +75,7 @@ class SourceStats:
     untimed_blocks: int = 0
 
     def as_dict(self) -> dict[str, int]:
+        """The counters as a plain dict (for JSON and status lines)."""
         return dataclasses.asdict(self)
 
 
@@ -114,13 +118,16 @@ class ConditionedSource:
         return AudioBlock(samples, t_capture, start_sample)
 
     def blocks(self) -> Iterator[AudioBlock]:  # pragma: no cover - overridden
+        """Yield conditioned 16 kHz blocks until the source ends or is closed."""
         raise NotImplementedError
 
     def close(self) -> None:
+        """Stop the source: a running :meth:`blocks` ends at its next block."""
         self._closed = True
 
     @property
     def closed(self) -> bool:
+        """Whether :meth:`close` has been called."""
         return self._closed
 
     def __enter__(self):

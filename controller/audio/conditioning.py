@@ -21,7 +21,6 @@ import math
 import time
 
 import numpy as np
-from scipy.signal import lfilter
 
 from headsync.core.rates import SAMPLE_RATE_HZ
 
@@ -32,6 +31,30 @@ DC_CUTOFF_HZ = 3.0
 SILENCE_DBFS = -70.0  # peak below this counts as silence (PCM16 noise floor is -96 dBFS)
 SILENCE_WARN_S = 5.0
 LOG_INTERVAL_S = 1.0
+
+
+def dc_block_filter(x: np.ndarray, pole: float, z: float) -> tuple[np.ndarray, float]:
+    """``lfilter([1, -1], [1, -pole], x, zi=[z])`` in numpy: (output, next state).
+
+    Not scipy.signal.lfilter because importing scipy.signal costs about 0.6 s of every
+    ``headsync predict``/``run`` start, and this one-pole filter is all the input needs.
+    ``y[n] = v[n] + pole * y[n-1]`` is evaluated chunk by chunk as
+    ``pole**i * cumsum(v * pole**-i)`` plus the carried output, with chunks short enough that
+    ``pole**-i`` stays below 4, so it matches lfilter to float rounding (about 1e-15).
+    """
+    v = np.empty_like(x)
+    v[0] = x[0] + z
+    np.subtract(x[1:], x[:-1], out=v[1:])
+    n_chunk = max(1, int(math.log(4.0) / -math.log(pole)))
+    powers = pole ** np.arange(min(n_chunk, len(x)) + 1)
+    y = np.empty_like(x)
+    prev = 0.0
+    for start in range(0, len(x), n_chunk):
+        seg = v[start:start + n_chunk]
+        p = powers[:len(seg)]
+        y[start:start + len(seg)] = p * np.cumsum(seg / p) + powers[1:len(seg) + 1] * prev
+        prev = float(y[start + len(seg) - 1])
+    return y, float(-x[-1] + pole * y[-1])
 
 
 class InputConditioner:
@@ -50,8 +73,6 @@ class InputConditioner:
         self.sample_rate = sample_rate
         # Pole for a -3 dB corner at DC_CUTOFF_HZ: R = exp(-2 pi fc / fs).
         self.pole = math.exp(-2.0 * math.pi * DC_CUTOFF_HZ / sample_rate)
-        self._b = np.array([1.0, -1.0])
-        self._a = np.array([1.0, -self.pole])
         self._zi: np.ndarray | None = None
         self._silence_peak = 10.0 ** (SILENCE_DBFS / 20.0)
         self.nonfinite = 0
@@ -97,7 +118,8 @@ class InputConditioner:
                 # Start as if the signal had always been at its first value: a DC offset
                 # present from the start gives no step transient.
                 self._zi = np.array([-x[0]])
-            x, self._zi = lfilter(self._b, self._a, x, zi=self._zi)
+            x, z = dc_block_filter(x, self.pole, float(self._zi[0]))
+            self._zi = np.array([z])
         self.samples += len(x)
         if self._pending_nonfinite or self._pending_clipped:
             self._maybe_log()

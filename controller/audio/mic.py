@@ -192,7 +192,7 @@ class MicSource(ConditionedSource):
         self._next_frame = 0  # device frames accounted for by the consumer
         self._out_samples = 0  # 16 kHz samples yielded
         self.clock: CaptureClock | None = None  # made when the stream's latency is known
-        self._stream = None
+        self._stream: Any | None = None  # a sounddevice.InputStream (untyped) once started
         self._lock = threading.Lock()
         self.latency_s: float | None = None
         self._last_warn = 0.0
@@ -312,6 +312,8 @@ class MicSource(ConditionedSource):
             x = np.concatenate([np.zeros(gap, np.float32), x])
             self.stats.dropouts += round(gap * SAMPLE_RATE_HZ / self.device_rate)
         first_frame = frame_index - max(gap, 0)
+        if self.clock is None:  # start() makes it before any block can arrive
+            raise RuntimeError(f"{self.name}: audio block before the capture clock was made")
         t_block = self.clock.update(first_frame, len(x), self._adc_age(adc, cur), now)
         self._next_frame = frame_index + frames
         if self.resampler is None:

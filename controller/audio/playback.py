@@ -19,6 +19,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -89,7 +90,7 @@ class DelayedPlayer:
         self._dac_leads = np.zeros(256)
         self._lead_count = 0
         self._lock = threading.Lock()
-        self._stream = None
+        self._stream: Any | None = None  # a sounddevice.OutputStream (untyped) once started
         self.stats = PlayerStats()
         self.output_latency_s: float | None = None
 
@@ -130,6 +131,8 @@ class DelayedPlayer:
             if self._anchor_t is None:
                 self._anchor_t = block.t_capture
                 self._next_input = block.start_sample
+            if self._next_input is None:  # set together with the anchor, never cleared
+                raise RuntimeError("playback: anchored but no expected input sample")
             gap = block.start_sample - self._next_input
             if gap > 0:  # a hole in the input: keep time by playing silence for it
                 samples = np.concatenate([np.zeros(gap, np.float32), samples])

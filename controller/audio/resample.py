@@ -12,7 +12,6 @@ from __future__ import annotations
 from math import gcd
 
 import numpy as np
-from scipy.signal import firwin, resample_poly
 
 
 def ratio(rate_in: int, rate_out: int) -> tuple[int, int]:
@@ -25,6 +24,9 @@ def resample(x: np.ndarray, rate_in: int, rate_out: int) -> np.ndarray:
     """Offline resampling of a 1-D signal (float64 out); identity when the rates match."""
     if rate_in == rate_out:
         return np.asarray(x, dtype=np.float64)
+    # Imported here: scipy.signal costs about 0.6 s at start-up and 16 kHz input never needs it.
+    from scipy.signal import resample_poly
+
     up, down = ratio(rate_in, rate_out)
     return resample_poly(np.asarray(x, dtype=np.float64), up, down)
 
@@ -50,6 +52,8 @@ class StreamingResampler:
             self.phases = np.ones((1, 1))
             self._reset()
             return
+        from scipy.signal import firwin  # only when resampling: see resample()
+
         self.half = 10 * max_rate  # scipy's half_len for the default Kaiser(5.0) window
         h = firwin(2 * self.half + 1, 1.0 / max_rate, window=("kaiser", 5.0)) * self.up
         self.taps_per_phase = -(-len(h) // self.up)

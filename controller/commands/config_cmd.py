@@ -7,6 +7,7 @@ import json
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``config check`` to the ``headsync`` parser."""
     p = sub.add_parser("config", help="validate configuration files")
     csub = p.add_subparsers(dest="config_command", required=True, metavar="ACTION")
     check = csub.add_parser("check", help="validate a config or robot profile and print it merged")
@@ -16,18 +17,21 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_check(args: argparse.Namespace) -> int:
+    """``headsync config check``: validate a pipeline config or robot profile and print it."""
     from headsync.controller.config import load_config
     from headsync.core.profile import is_profile_table, load_profile
     from headsync.core.resources import resolve_path
     from headsync.core.settings import load_toml, to_dict
 
     table = load_toml(args.file)
+    obj: object  # a RobotProfile or a PipelineConfig: to_dict takes either
     if is_profile_table(table):
         obj = load_profile(args.file)
         kind = "robot profile"
     else:
-        obj = load_config(args.file)
-        load_profile(resolve_path(obj.runtime.profile, None))
+        config = load_config(args.file)
+        load_profile(resolve_path(config.runtime.profile, None))
+        obj = config
         kind = "pipeline config"
     data = to_dict(obj)
     if args.json:

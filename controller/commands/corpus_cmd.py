@@ -8,6 +8,7 @@ import sys
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``corpus synth``, ``corpus stats`` and ``corpus sample`` to the parser."""
     p = sub.add_parser("corpus", help="synthesise a talking-head corpus and check its statistics")
     csub = p.add_subparsers(dest="corpus_command", required=True, metavar="ACTION")
 
@@ -40,6 +41,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_synth(args: argparse.Namespace) -> int:
+    """``headsync corpus synth``: generate a synthetic speech and head-motion corpus."""
     from headsync.models.corpus.generate import generate_corpus
 
     tty = sys.stderr.isatty()
@@ -62,6 +64,7 @@ def run_synth(args: argparse.Namespace) -> int:
 
 
 def run_stats(args: argparse.Namespace) -> int:
+    """``headsync corpus stats``: compare a corpus's motion statistics with the reference."""
     from headsync.models.corpus.calibrate import (
         REFERENCE_PATH,
         compare_to_reference,
@@ -78,6 +81,7 @@ def run_stats(args: argparse.Namespace) -> int:
 
 
 def run_sample(args: argparse.Namespace) -> int:
+    """``headsync corpus sample``: write a short demo speech WAV."""
     from headsync.models.corpus.generate import write_sample
 
     duration = write_sample(args.out, seed=args.seed)

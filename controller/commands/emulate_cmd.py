@@ -11,6 +11,7 @@ from headsync.controller.commands.backends import SERVO_PHYSICS
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``emulate`` to the ``headsync`` parser."""
     from headsync.firmware_bridge.virtual_bus import FAULT_HELP
 
     p = sub.add_parser(
@@ -40,6 +41,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """``headsync emulate``: serve the profile's servos on a pseudo-terminal until stopped."""
     from headsync.controller.commands.backends import make_physics
     from headsync.controller.config import load_config
     from headsync.core.errors import InputError

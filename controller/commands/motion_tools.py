@@ -10,6 +10,7 @@ log = logging.getLogger(__name__)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add the motion CSV tools ``filter``, ``noise`` and ``evaluate`` to the parser."""
     from headsync.controller.config import FILTER_METHODS
 
     p = sub.add_parser("filter", help="filter a motion CSV, or match baselines' >5 Hz power",
@@ -70,6 +71,7 @@ def _filter_overrides(args: argparse.Namespace) -> dict:
 
 
 def run_filter(args: argparse.Namespace) -> int:
+    """``headsync filter``: filter a motion CSV, or match baselines' >5 Hz power share."""
     from headsync.controller.config import load_config
     from headsync.controller.filters import make_filter
     from headsync.controller.motion_io import read_motion_csv, write_motion_csv
@@ -102,6 +104,7 @@ def run_filter(args: argparse.Namespace) -> int:
 
 
 def run_noise(args: argparse.Namespace) -> int:
+    """``headsync noise``: add dropout or Gaussian noise to a motion CSV."""
     from headsync.controller.motion_io import read_motion_csv, write_motion_csv
     from headsync.controller.noise import add_noise
     from headsync.core.errors import InputError
@@ -118,6 +121,7 @@ def run_noise(args: argparse.Namespace) -> int:
 
 
 def run_evaluate(args: argparse.Namespace) -> int:
+    """``headsync evaluate``: score a predicted motion CSV against a reference."""
     from headsync.controller.metrics import evaluate
     from headsync.controller.motion_io import read_motion_csv, read_vad_csv
     from headsync.core.errors import InputError

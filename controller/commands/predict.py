@@ -1,4 +1,7 @@
-"""``headsync predict AUDIO.wav OUT.csv``: head motion for a WAV file, as fast as possible.
+"""``headsync predict AUDIO OUT.csv``: head motion for an audio file, as fast as possible.
+
+AUDIO is WAV, FLAC, OGG (Vorbis, Opus) or MP3, any rate or channel count (read by
+:mod:`headsync.controller.audio.ingest`, as ``headsync run`` reads a file).
 
 It runs the same streaming pipeline as ``headsync run`` (MFCC, regressor, motion filter,
 head mapper) over the file in one-second blocks and writes the filtered rotation vectors as
@@ -13,11 +16,14 @@ from headsync.controller.config import FILTER_METHODS, MODES
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``predict`` to the ``headsync`` parser."""
     p = sub.add_parser(
-        "predict", help="predict head motion for a WAV file (batch, faster than real time)",
-        description="Run the streaming pipeline over AUDIO.wav as fast as possible and write "
-                    "the filtered head motion as a motion CSV (time,rx,ry,rz at 100 Hz).")
-    p.add_argument("audio", metavar="AUDIO.wav", help="input WAV (any rate or channel count)")
+        "predict", help="predict head motion for an audio file (batch, faster than real time)",
+        description="Run the streaming pipeline over AUDIO (WAV, FLAC, OGG/Opus or MP3) as "
+                    "fast as possible and write the filtered head motion as a motion CSV "
+                    "(time,rx,ry,rz at 100 Hz).")
+    p.add_argument("audio", metavar="AUDIO",
+                   help="input audio: WAV, FLAC, OGG/Opus or MP3, any rate or channel count")
     p.add_argument("output", metavar="OUT.csv", help="motion CSV to write")
     p.add_argument("--config", metavar="FILE", help="pipeline config (merged onto the defaults)")
     p.add_argument("--filter", choices=FILTER_METHODS, default=None,
@@ -46,6 +52,7 @@ def write_joints_csv(path: str, joints, fs: float) -> None:
 
 
 def run_predict(args: argparse.Namespace) -> int:
+    """``headsync predict``: run the pipeline over an audio file and write motion CSV."""
     import time
 
     from headsync.controller.config import load_config

@@ -1,4 +1,4 @@
-"""``headsync run``: drive a head from live audio (microphone, WAV file or text-to-speech).
+"""``headsync run``: drive a head from live audio (microphone, audio file or text-to-speech).
 
 Everything that can be wrong with the user's input (config, profile, models, audio file,
 telemetry path, device) is checked before the head is touched: a bad config never moves a
@@ -12,11 +12,13 @@ import logging
 
 log = logging.getLogger(__name__)
 
-INPUT_HELP = ('"mic" (default microphone, or audio.device), a WAV file (played in real '
-              'time; the run ends with the file), or tts:"text" (espeak-ng)')
+INPUT_HELP = ('"mic" (default microphone, or audio.device), an audio file (WAV, FLAC, '
+              'OGG/Opus or MP3, played in real time; the run ends with the file), or '
+              'tts:"text" (espeak-ng)')
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``run`` to the ``headsync`` parser."""
     p = sub.add_parser(
         "run", help="move a head from live audio",
         description="Run the streaming pipeline on live audio and send joint targets to a head "
@@ -64,10 +66,10 @@ def _overrides(args: argparse.Namespace) -> dict:
 
 
 def open_input(spec: str, config, realtime: bool = True):
-    """The audio source named by ``--input``: ``mic``, ``tts:TEXT`` or a WAV path.
+    """The audio source named by ``--input``: ``mic``, ``tts:TEXT`` or an audio file path.
 
     Raises:
-        InputError: a missing or unreadable WAV file, empty TTS text, an unknown device.
+        InputError: a missing or unreadable audio file, empty TTS text, an unknown device.
         RuntimeFailure: PortAudio or espeak-ng missing.
     """
     from headsync.controller.audio import open_input as open_audio
@@ -79,6 +81,7 @@ def open_input(spec: str, config, realtime: bool = True):
 
 
 def run(args: argparse.Namespace) -> int:
+    """``headsync run``: drive a head from live audio until Ctrl-C or SIGTERM."""
     import json
 
     from headsync.controller.commands.backends import make_driver

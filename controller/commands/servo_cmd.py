@@ -9,7 +9,9 @@ from __future__ import annotations
 import argparse
 import contextlib
 import math
+import os
 import sys
+from pathlib import Path
 
 DEFAULT_BAUD = 1_000_000
 
@@ -28,12 +30,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     scan.set_defaults(func=run_scan)
 
     cal = sub.add_parser(
-        "calibrate", help="record neutral pose and joint limits into a robot profile",
+        "calibrate", help="record neutral pose and joint limits into your robot profile",
         description="Torque goes off; you move the head to its neutral pose and each joint "
-        "to its negative and positive end; the profile gets the zero offsets and limits "
-        "(written atomically, the old file kept as a .bak).")
+        "to its negative and positive end; a copy of the profile with the zero offsets and "
+        "limits is written to your own file (atomically; a file it replaces is kept as a "
+        ".bak). The shipped profiles are never modified.")
     cal.add_argument("--port", required=True, help="serial port of the head")
-    cal.add_argument("--profile", required=True, help="robot profile TOML to update")
+    cal.add_argument("--profile", required=True,
+                     help="robot profile TOML to calibrate (shipped, e.g. "
+                     "config/robots/xl430_head.toml, or your own)")
+    cal.add_argument("--out", default=None, metavar="FILE",
+                     help="where to write the calibrated profile (default: "
+                     "$XDG_CONFIG_HOME/headsync/robots/<profile file name>, XDG_CONFIG_HOME "
+                     "being ~/.config if unset; a symlink is followed and kept)")
     cal.add_argument("--baud", type=int, default=None, help="default: the profile's")
     cal.add_argument("--min-span-deg", type=float, default=10.0,
                      help="refuse joint ranges narrower than this (default 10)")
@@ -77,6 +86,7 @@ def _sdk_bauds() -> list[int]:
 
 
 def run_scan(args: argparse.Namespace) -> int:
+    """``headsync scan``: ping a port (at one or every baud rate) and list the servos."""
     from headsync.core.errors import RuntimeFailure
     from headsync.firmware_bridge.bus import DynamixelBus
     from headsync.firmware_bridge.tables import MODEL_BY_NUMBER
@@ -135,6 +145,7 @@ def _open_one(port: str, baud: int, dxl_id: int):
 
 
 def run_servo(args: argparse.Namespace) -> int:
+    """``headsync servo``: inspect or configure one servo (info, torque, reboot, ID, baud)."""
     from headsync.core.errors import RuntimeFailure
     from headsync.firmware_bridge.bus import BusError
 
@@ -304,17 +315,46 @@ class _Prompter:
 JOINT_HINTS = {"pan": "turn the head", "tilt": "nod the head", "roll": "tilt the head sideways"}
 
 
+def _calibration_destination(profile_path: Path, out: str | None) -> Path:
+    """The file ``headsync calibrate`` writes, checked before the person moves the head.
+
+    ``--out`` must differ from the input profile, so asking for a copy never rewrites the
+    original; without ``--out`` the result goes to the per-user config folder (which may be
+    the input itself when recalibrating a profile kept there).
+
+    Raises:
+        InputError: ``--out`` is the input profile, or the file is in the installed package.
+    """
+    from headsync.core.errors import InputError
+    from headsync.firmware_bridge.calibration import default_output_path, resolve_destination
+
+    default = default_output_path(profile_path)
+    # absolute, so the printed `--profile` hint works from any folder; links are not resolved
+    dest = default if out is None else Path(out).expanduser().absolute()
+    target = resolve_destination(dest)
+    if out is not None and (target == profile_path.resolve() or (
+            target.exists() and os.path.samefile(target, profile_path))):
+        raise InputError(f"--out {out}: that is the input profile; name another file "
+                         f"(without --out the calibrated profile goes to {default})")
+    return dest
+
+
 def run_calibrate(args: argparse.Namespace) -> int:
+    """``headsync calibrate``: record neutral pose and joint limits into a profile copy."""
     from headsync.core.errors import InputError, RuntimeFailure
     from headsync.core.joints import JOINT_ORDER
     from headsync.core.profile import load_profile
+    from headsync.core.resources import resolve_path
     from headsync.firmware_bridge.bus import BusError
     from headsync.firmware_bridge.calibration import compute_calibration, write_profile
     from headsync.firmware_bridge.driver import DynamixelHead
 
     if args.min_span_deg <= 0 or args.margin_deg < 0:
         raise InputError("--min-span-deg must be > 0 and --margin-deg >= 0")
-    profile = load_profile(args.profile)
+    # as `headsync run --profile` does: a shipped name like config/robots/... from any folder
+    profile_path = resolve_path(args.profile)
+    profile = load_profile(profile_path)
+    dest = _calibration_destination(profile_path, args.out)
     if args.baud is not None:
         import dataclasses
 
@@ -348,8 +388,11 @@ def run_calibrate(args: argparse.Namespace) -> int:
         print(f"{n:<5} zero_offset_rad {v.zero_offset_rad:+.4f}  min_rad {v.min_rad:+.4f}  "
               f"max_rad {v.max_rad:+.4f}")
     if args.dry_run:
-        print("dry run: profile not written")
+        print(f"dry run: profile not written (would write {dest})")
         return 0
-    backup = write_profile(args.profile, values)
-    print(f"wrote {args.profile} (previous version kept as {backup})")
+    backup = write_profile(profile_path, values, dest)
+    kept = f" (previous version kept as {backup})" if backup is not None else ""
+    print(f"wrote {dest}{kept}")
+    print(f"use it with --profile {dest}, e.g. headsync run --backend dynamixel --profile "
+          f"{dest} --port {args.port}, or set runtime.profile = \"{dest}\" in your config")
     return 0

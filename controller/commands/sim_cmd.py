@@ -21,11 +21,11 @@ log = logging.getLogger(__name__)
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``sim`` subcommand."""
     p = subparsers.add_parser(
-        "sim", help="play a speech WAV or a motion CSV through the MuJoCo head",
-        description="Run AUDIO.wav through the whole pipeline (or play MOTION.csv) into the "
-                    "simulated head; write an MP4 (video + speech), a PNG plot and a metrics "
-                    "table (SPARC, tracking error, lag, latency) into --out.")
-    p.add_argument("input", metavar="AUDIO.wav|MOTION.csv", help="speech WAV or motion CSV")
+        "sim", help="play a speech file or a motion CSV through the MuJoCo head",
+        description="Run AUDIO (WAV, FLAC, OGG/Opus, MP3) through the whole pipeline (or play "
+                    "MOTION.csv) into the simulated head; write an MP4 (video + speech), a PNG "
+                    "plot and a metrics table (SPARC, tracking error, lag, latency) into --out.")
+    p.add_argument("input", metavar="AUDIO|MOTION.csv", help="speech file or motion CSV")
     p.add_argument("--config", help="pipeline config TOML (merged onto config/default.toml)")
     p.add_argument("--filter", help="motion filter (ae, mva, gaussian, savgol, one_euro, "
                                     "none); default: the config's for audio, none for motion")
@@ -104,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
     print(format_table(result.metrics), end="")
     video = result.metrics.get("video")
     if video:
-        codecs = "H.264 + AAC" if source.suffix.lower() == ".wav" else "H.264"
+        codecs = "H.264" if source.suffix.lower() == ".csv" else "H.264 + AAC"
         print(f"video: {video['width']}x{video['height']} at {video['fps']} fps, "
               f"{video['duration_s']:.2f} s, {codecs}, rendered with "
               f"MUJOCO_GL={video['gl_backend']} at {video['render_fps']:.0f} frames/s")

@@ -7,6 +7,7 @@ from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``telemetry plot`` to the ``headsync`` parser."""
     p = sub.add_parser("telemetry", help="inspect telemetry recorded by `headsync run`")
     tsub = p.add_subparsers(dest="telemetry_command", required=True, metavar="ACTION")
     plot = tsub.add_parser(
@@ -20,6 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_plot(args: argparse.Namespace) -> int:
+    """``headsync telemetry plot``: draw a telemetry CSV recorded by ``headsync run``."""
     from headsync.controller.telemetry import read_telemetry
     from headsync.core.errors import InputError
 

@@ -20,6 +20,7 @@ QUICK_SPEAKERS = 4
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``train`` and ``report`` to the ``headsync`` parser."""
     p = sub.add_parser(
         "train", help="train the regressor and post-filter models from a corpus",
         description="Train, select and export the four shipped models (paper and low-latency "
@@ -85,6 +86,7 @@ def _synth(corpus: Path, minutes: float, speakers: int, seed: int, progress: boo
 
 
 def run_train(args: argparse.Namespace) -> int:
+    """``headsync train``: train, select and export the shipped models from a corpus."""
     from headsync.core.errors import InputError
     from headsync.models.training.train import Plan, load_dataset, run_training
 
@@ -179,6 +181,7 @@ def _print_summary(summary, synth_info, study_s: float, eval_s: float, total: fl
 
 
 def run_report(args: argparse.Namespace) -> int:
+    """``headsync report``: evaluate the shipped models and write REPORT.md."""
     from headsync.core.errors import InputError
     from headsync.models.training.report import write_report
 

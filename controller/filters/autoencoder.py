@@ -4,16 +4,16 @@ Windows of ``W = window_frames`` rows start every ``hop_frames`` frames on a gri
 frame 0 (window k covers frames ``k*hop ... k*hop + W - 1``). The model reconstructs each
 window; only rows ``[keep_start, keep_stop)`` of the reconstruction are used, each weighted
 by a Hann shape over the kept rows plus a small floor, and frame t's output is
-``sum_k w * y_k(t) / sum_k w`` over the windows whose kept rows contain t (COMMON.md,
-"postfilter contract"). Every window whose kept rows touch ``[0, n)`` is computed; where a
+``sum_k w * y_k(t) / sum_k w`` over the windows whose kept rows contain t (docs/design.md,
+"Data flow"). Every window whose kept rows touch ``[0, n)`` is computed; where a
 window reaches before the first or past the last frame, the sequence is extended by repeating
 that frame (edge padding), so the first and last windows are full.
 
 Weights: with ``L = keep_stop - keep_start`` kept rows, row i gets
 ``0.5 - 0.5*cos(2*pi*(i + 0.5)/L) + WEIGHT_FLOOR``. In paper mode (W = 50, hop 25, all rows
 kept) the Hann parts of the two windows over a frame sum to exactly 1, so the floor only
-matters at the ends; with hop = L (the low-latency layout, hop 4 keep 44..48) each frame is
-covered by exactly one window.
+matters at the ends; with hop = L each frame is covered by exactly one window, and with the
+shipped low-latency card (hop 2, rows 44..49 kept, L = 6) by three.
 
 Look-ahead: frame t is final once the last window whose kept rows contain t is complete,
 which is ``W - 1 - keep_start`` frames later (49 frames = 490 ms in paper mode, 5 frames in
@@ -119,6 +119,8 @@ class AutoencoderFilter:
         count = k_stop - self._next_k
         if count <= 0:
             return
+        if self._buf is None:
+            raise RuntimeError("AutoencoderFilter: windows to add but no input buffered")
         first = self._next_k * self.hop - self._buf_start
         span = (count - 1) * self.hop + self.window
         kept = self._reconstruct(self._buf[first: first + span], count)
@@ -148,6 +150,8 @@ class AutoencoderFilter:
         # Rows before the next window's first frame are never needed again.
         drop = self._next_k * self.hop - self._buf_start
         if drop > 0:
+            if self._buf is None:
+                raise RuntimeError("AutoencoderFilter: rows to drop but no input buffered")
             self._buf = self._buf[drop:]
             self._buf_start += drop
         return out

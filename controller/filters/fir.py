@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
-from scipy.signal import savgol_coeffs
 
 
 class FirFilter:
@@ -34,6 +33,7 @@ class FirFilter:
         return windows @ self.kernel
 
     def push(self, chunk: np.ndarray) -> np.ndarray:
+        """Consume rows (n, d) and return the filtered rows whose look-ahead has arrived."""
         chunk = np.asarray(chunk, dtype=float)
         if chunk.ndim == 1:
             chunk = chunk[:, None]
@@ -48,6 +48,7 @@ class FirFilter:
         return out
 
     def flush(self) -> np.ndarray:
+        """Edge-pad the end, return the remaining filtered rows and reset."""
         if self._buf is None:
             return np.empty((0, 3))
         buf = self._buf
@@ -57,6 +58,7 @@ class FirFilter:
         return self._apply(np.concatenate([buf, np.repeat(buf[-1:], self.right, axis=0)]))
 
     def offline(self, x: np.ndarray) -> np.ndarray:
+        """The offline twin: filter a whole (n, d) array with edge padding."""
         x = np.asarray(x, dtype=float)
         if len(x) == 0:
             return np.empty_like(x)
@@ -84,5 +86,8 @@ def savitzky_golay(window: int, order: int) -> FirFilter:
     """Savitzky–Golay smoothing: local least-squares polynomial of ``order`` over ``window``."""
     if window % 2 == 0 or order >= window:
         raise ValueError(f"Savitzky–Golay needs an odd window > order, got {window}, {order}")
+    # scipy.signal takes about 0.8 s to import: only the savgol filter pays for it.
+    from scipy.signal import savgol_coeffs
+
     return FirFilter(savgol_coeffs(window, order, use="dot"), window // 2,
                      f"savgol(window={window}, order={order})")

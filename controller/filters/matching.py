@@ -14,6 +14,7 @@ from headsync.controller.metrics import hf_power_share
 
 @dataclass(frozen=True)
 class HfMatch:
+    """Moving-average window and Gaussian sigma matched to a target >5 Hz power share."""
     target_share: float
     mva_window: int
     mva_share: float

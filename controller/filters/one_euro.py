@@ -34,6 +34,7 @@ class OneEuroFilter:
         self._dx: np.ndarray | None = None
 
     def push(self, chunk: np.ndarray) -> np.ndarray:
+        """Filter rows (n, 3) causally; the output has the same length."""
         chunk = np.asarray(chunk, dtype=float)
         out = np.empty_like(chunk)
         a_d = _alpha(self.d_cutoff_hz, self.rate_hz)
@@ -49,10 +50,12 @@ class OneEuroFilter:
         return out
 
     def flush(self) -> np.ndarray:
+        """Reset the filter state; there is nothing held back to return."""
         self._x = self._dx = None
         return np.empty((0, 3))
 
     def offline(self, x: np.ndarray) -> np.ndarray:
+        """The offline twin: filter a whole array with a fresh filter."""
         twin = OneEuroFilter(self.min_cutoff_hz, self.beta, self.d_cutoff_hz, self.rate_hz)
         return twin.push(x)
 
@@ -64,10 +67,13 @@ class Identity:
     name = "none"
 
     def push(self, chunk: np.ndarray) -> np.ndarray:
+        """Return ``chunk`` unchanged (as floats)."""
         return np.asarray(chunk, dtype=float)
 
     def flush(self) -> np.ndarray:
+        """Return no rows: nothing is held back."""
         return np.empty((0, 3))
 
     def offline(self, x: np.ndarray) -> np.ndarray:
+        """Return ``x`` unchanged (as floats)."""
         return np.asarray(x, dtype=float)

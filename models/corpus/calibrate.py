@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import logging
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from scipy.signal import butter, sosfiltfilt, welch
@@ -160,7 +161,7 @@ def motion_stats(motions: list[np.ndarray], vads: list[np.ndarray] | None = None
     }
     if vad_pieces:
         vad = np.concatenate(vad_pieces)
-        split = {"fraction_speaking": float(vad.mean())}
+        split: dict[str, Any] = {"fraction_speaking": float(vad.mean())}
         for label, mask in (("speaking", vad), ("not_speaking", ~vad)):
             if mask.sum() > 1:
                 split[label] = {
@@ -228,7 +229,7 @@ def compare_to_reference(corpus_dir: str | Path, reference_path: str | Path = RE
     """Compare a corpus's motion statistics with the real reference (pooled, rotvec).
 
     Args:
-        corpus_dir: corpus folder (COMMON.md layout).
+        corpus_dir: corpus folder (the layout of models/README.md).
         reference_path: the reference statistics JSON.
         speakers: restrict to these speakers (default: all).
 
@@ -241,9 +242,10 @@ def compare_to_reference(corpus_dir: str | Path, reference_path: str | Path = RE
     ref = reference["sources"]["pooled"]["rotvec"]
     ref_va = reference.get("openface_interviews_by_voice_activity", {})
     motions, vads, names = load_corpus_motion(corpus_dir, speakers)
-    have_vad = all(v is not None for v in vads)
+    known_vads = [v for v in vads if v is not None]
+    have_vad = len(known_vads) == len(vads)
     segment_s = _ref_segment_s(reference)
-    gen = motion_stats(motions, vads if have_vad else None, segment_s=segment_s)
+    gen = motion_stats(motions, known_vads if have_vad else None, segment_s=segment_s)
     gen_file = motion_stats(motions, None, segment_s=None)
     rows: list[dict] = []
 

@@ -1,4 +1,4 @@
-"""Generate a whole synthesised corpus in the layout of COMMON.md, deterministic from a seed.
+"""Generate a whole synthesised corpus in the layout of models/README.md, deterministic from a seed.
 
 Every utterance is an independent task seeded by (corpus seed, speaker, utterance), so the
 files do not depend on the number of worker processes or the order they finish in; the same
@@ -53,6 +53,7 @@ class UtteranceTask:
 
     @property
     def name(self) -> str:
+        """File stem of the utterance, ``<speaker>_<index>``."""
         return f"{self.style.name}_{self.utt_index:03d}"
 
 

@@ -32,7 +32,7 @@ from headsync.models.corpus.prosody import Prosody
 from headsync.models.corpus.speakers import SpeakerStyle
 
 FS = float(FRAME_RATE_HZ)
-NOD_DEG = (1.0, 6.0)      # nod amplitude range (DESIGN.md)
+NOD_DEG = (1.0, 6.0)      # nod amplitude range
 NOD_S = (0.25, 0.6)       # nod duration range
 MAX_LEAD_S = 0.1          # gestures lead or lag their accent by at most this
 
@@ -226,11 +226,11 @@ def generate_motion(prosody: Prosody, style: SpeakerStyle, rng: np.random.Genera
             if rng.random() < prob:  # raise, turn or tilt and back, apex near the accent
                 amp = size * ex * (0.6 + 0.8 * s) * np.exp(rng.normal(0.0, 0.3))
                 gdur = rng.uniform(*dur_range)
-                i0, b = bump(n, t - _lead(style, rng) * FS, 0.45 * gdur, 0.55 * gdur)
+                i0, shape = bump(n, t - _lead(style, rng) * FS, 0.45 * gdur, 0.55 * gdur)
                 # a speaker's emphasis gestures go one way (their habit), so speech
                 # predicts them; random signs would average to nothing under MSE
                 sign = (1.0, style.yaw_gesture_sign, style.roll_gesture_sign)[axis]
-                _add(deg[:, axis], i0, b, sign * amp)
+                _add(deg[:, axis], i0, shape, sign * amp)
         if rng.random() > style.nod_prob:
             continue
         amp = style.nod_deg * ex * wp * (0.55 + 0.9 * s) * np.exp(rng.normal(0.0, 0.3))
@@ -239,8 +239,8 @@ def generate_motion(prosody: Prosody, style: SpeakerStyle, rng: np.random.Genera
         apex = t - _lead(style, rng) * FS
         sign = 1.0  # nods go down
         rise = dur * rng.uniform(0.35, 0.5)           # down quickly, back more slowly
-        i0, b = bump(n, apex, rise, dur - rise)
-        _add(deg[:, 0], i0, b, sign * amp)
+        i0, shape = bump(n, apex, rise, dur - rise)
+        _add(deg[:, 0], i0, shape, sign * amp)
         # Cross-axis coupling: a nod drags a little roll and yaw, slightly delayed.
         j0, bc = bump(n, apex + 2.0, rise, dur - rise)
         _add(deg[:, 2], j0, bc, sign * amp * style.nod_roll * rng.uniform(0.6, 1.4))
@@ -258,10 +258,10 @@ def generate_motion(prosody: Prosody, style: SpeakerStyle, rng: np.random.Genera
             continue
         amp = style.syllable_deg * ex * (0.4 + 0.8 * s) * np.exp(rng.normal(0.0, 0.3))
         dur = rng.uniform(0.16, 0.26)
-        i0, b = bump(n, t - _lead(style, rng) * FS, 0.45 * dur, 0.55 * dur)
-        _add(deg[:, 0], i0, b, amp)
-        _add(deg[:, 1], i0, b, amp * 0.4 * rng.normal())
-        _add(deg[:, 2], i0, b, amp * 0.4 * rng.normal())
+        i0, shape = bump(n, t - _lead(style, rng) * FS, 0.45 * dur, 0.55 * dur)
+        _add(deg[:, 0], i0, shape, amp)
+        _add(deg[:, 1], i0, shape, amp * 0.4 * rng.normal())
+        _add(deg[:, 2], i0, shape, amp * 0.4 * rng.normal())
 
     # --- posture shifts at phrase starts, shakes and relaxing at phrase ends ---------------
     for a, b in prosody.phrases:

@@ -11,7 +11,7 @@ the kind a regressor on MFCCs can pick up:
 - pitch accents: the strongest nuclei by energy and pitch excursion, spaced >= 300 ms,
 - phrases: stretches of speech between pauses of at least 200 ms.
 
-Frame ``t`` is centred on sample ``t * 160`` like the MFCC frames (COMMON.md).
+Frame ``t`` is centred on sample ``t * 160`` like the MFCC frames (``controller.features``).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from scipy.signal import butter, find_peaks, sosfiltfilt
 
 from headsync.core.rates import FRAME_RATE_HZ, HOP_SAMPLES, SAMPLE_RATE_HZ
 
-MIN_PAUSE_S = 0.2   # a silence this long separates phrases (DESIGN.md)
+MIN_PAUSE_S = 0.2   # a silence this long separates phrases
 MIN_PHRASE_S = 0.15  # shorter bursts are clicks, not phrases
 F0_MIN_HZ, F0_MAX_HZ = 60.0, 400.0
 
@@ -58,6 +58,7 @@ class Prosody:
 
     @property
     def n_frames(self) -> int:
+        """Number of 100 Hz frames the prosody covers."""
         return len(self.loudness_db)
 
 

@@ -10,6 +10,7 @@ individual speakers differ in expressivity, preferred axes and gesture rate as p
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -153,6 +154,16 @@ def _voices(n: int, rng: np.random.Generator) -> list[str]:
     return voices
 
 
+def _xyz(values: Iterable[float]) -> tuple[float, float, float]:
+    """The three per-axis values (pitch, yaw, roll) of ``values`` as a tuple.
+
+    Raises:
+        ValueError: ``values`` does not hold exactly three numbers.
+    """
+    pitch, yaw, roll = values
+    return pitch, yaw, roll
+
+
 def _follow(pitch: float, yaw: float, roll: float) -> dict[str, tuple[float, float, float]]:
     """Voice-following coefficients from the per-axis amplitudes (degrees per drive std).
 
@@ -208,7 +219,7 @@ def make_speakers(n: int, seed: int) -> list[SpeakerStyle]:
             rebound_prob=round(float(u(0.3, 0.7)), 4),
             lead_s=round(float(u(-0.04, 0.08)), 4),
             lead_jitter_s=round(float(u(0.02, 0.04)), 4),
-            axis_weights=tuple(round(float(w), 4) for w in weights),
+            axis_weights=_xyz(round(float(w), 4) for w in weights),
             yaw_gesture_prob=round(float(u(0.3, 0.6)), 4),
             yaw_gesture_deg=round(float(weights[1] * u(1.9, 3.1)), 4),
             roll_gesture_prob=round(float(u(0.2, 0.4)), 4),
@@ -216,17 +227,17 @@ def make_speakers(n: int, seed: int) -> list[SpeakerStyle]:
             shake_prob=round(float(u(0.3, 0.6)), 4),
             turn_prob=round(float(u(0.35, 0.7)), 4),
             tilt_prob=round(float(u(0.35, 0.7)), 4),
-            posture_deg=tuple(round(float(ex_post * w * u(lo, hi)), 4)
-                              for w, (lo, hi) in zip(weights, ((1.4, 2.0), (1.5, 2.1),
-                                                               (1.0, 1.4)), strict=True)),
+            posture_deg=_xyz(round(float(ex_post * w * u(lo, hi)), 4)
+                             for w, (lo, hi) in zip(weights, ((1.4, 2.0), (1.5, 2.1),
+                                                              (1.0, 1.4)), strict=True)),
             shift_dur_s=round(float(u(0.7, 1.1)), 4),
             accent_shift_prob=round(float(u(0.15, 0.35)), 4),
             yaw_roll=round(float(u(-0.9, -0.3)), 4),
             nod_roll=round(float(rng.choice([-1.0, 1.0], p=[0.2, 0.8]) * u(0.3, 0.55)), 4),
             nod_yaw=round(float(rng.choice([-1.0, 1.0]) * u(0.05, 0.2)), 4),
             syllable_deg=round(float(u(0.2, 0.4)), 4),
-            drift_deg=tuple(round(float(drift_scale * u(lo, hi)), 4)
-                            for lo, hi in ((1.2, 1.8), (1.05, 1.7), (1.45, 2.35))),
+            drift_deg=_xyz(round(float(drift_scale * u(lo, hi)), 4)
+                           for lo, hi in ((1.2, 1.8), (1.05, 1.7), (1.45, 2.35))),
             drift_tau_s=round(float(u(2.0, 5.0)), 4),
             breath_hz=round(float(u(0.2, 0.33)), 4),
             breath_deg=round(float(u(0.2, 0.5)), 4),

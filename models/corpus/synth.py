@@ -8,6 +8,7 @@ function of its seed; espeak-ng itself is deterministic for a given text and voi
 
 from __future__ import annotations
 
+import io
 import logging
 import shutil
 import subprocess
@@ -17,8 +18,8 @@ from pathlib import Path
 from xml.sax.saxutils import escape
 
 import numpy as np
-from scipy.signal import resample_poly
 
+from headsync.controller.audio.ingest import read_audio
 from headsync.core.errors import InputError, RuntimeFailure
 from headsync.core.rates import FRAME_RATE_HZ, HOP_SAMPLES, SAMPLE_RATE_HZ
 from headsync.models.corpus.speakers import SpeakerStyle
@@ -26,8 +27,7 @@ from headsync.models.corpus.speakers import SpeakerStyle
 log = logging.getLogger(__name__)
 
 ESPEAK = "espeak-ng"
-ESPEAK_RATE_HZ = 22050
-MIN_PAUSE_S = 0.2  # shortest pause between phrases: a phrase boundary (DESIGN.md)
+MIN_PAUSE_S = 0.2  # shortest pause between phrases: a phrase boundary
 
 # --- a tiny grammar ----------------------------------------------------------------------
 
@@ -144,23 +144,6 @@ def espeak_available() -> bool:
     return shutil.which(ESPEAK) is not None
 
 
-def _parse_wav_bytes(data: bytes) -> tuple[np.ndarray, int]:
-    """Samples and rate of a PCM16 WAV written to a pipe (whose chunk sizes are bogus)."""
-    if data[:4] != b"RIFF" or data[8:12] != b"WAVE":
-        raise RuntimeFailure("espeak-ng did not return a WAV stream")
-    pos, rate = 12, ESPEAK_RATE_HZ
-    while pos + 8 <= len(data):
-        cid, size = data[pos:pos + 4], int.from_bytes(data[pos + 4:pos + 8], "little")
-        if cid == b"fmt ":
-            rate = int.from_bytes(data[pos + 12:pos + 16], "little")
-        if cid == b"data":
-            raw = data[pos + 8:]  # size is 0x7ffff... on a pipe: take the rest
-            raw = raw[:len(raw) - len(raw) % 2]
-            return np.frombuffer(raw, dtype="<i2").astype(np.float32) / 32768.0, rate
-        pos += 8 + size
-    raise RuntimeFailure("espeak-ng WAV stream has no data chunk")
-
-
 def espeak(text: str, voice: str, rate_wpm: int, pitch: int, pitch_range_pct: int,
            word_gap: int) -> np.ndarray:
     """Speak ``text`` with espeak-ng; return float32 samples at 16 kHz.
@@ -177,12 +160,13 @@ def espeak(text: str, voice: str, rate_wpm: int, pitch: int, pitch_range_pct: in
     if proc.returncode != 0:
         raise RuntimeFailure(f"espeak-ng failed ({proc.returncode}) for voice {voice}: "
                              f"{proc.stderr.decode(errors='replace').strip()}")
-    samples, rate = _parse_wav_bytes(proc.stdout)
-    if rate != SAMPLE_RATE_HZ:
-        from fractions import Fraction
-
-        ratio = Fraction(SAMPLE_RATE_HZ, rate)
-        samples = resample_poly(samples, ratio.numerator, ratio.denominator).astype(np.float32)
+    # The WAV on the pipe has no true sizes (espeak-ng cannot seek back); the ingest reads
+    # it to its end and converts 22.05 kHz to 16 kHz as it converts any file.
+    try:
+        samples, _ = read_audio(io.BytesIO(proc.stdout), name=f"espeak-ng ({voice})",
+                                log_level=logging.DEBUG)
+    except InputError as exc:
+        raise RuntimeFailure(f"espeak-ng did not return a readable WAV stream: {exc}") from None
     return samples
 
 
@@ -220,10 +204,12 @@ class Utterance:
 
     @property
     def duration_s(self) -> float:
+        """Length of the audio in seconds."""
         return len(self.audio) / SAMPLE_RATE_HZ
 
     @property
     def n_frames(self) -> int:
+        """Number of 100 Hz frames over the audio (frame 0 at sample 0)."""
         return 1 + len(self.audio) // HOP_SAMPLES
 
 
@@ -313,7 +299,7 @@ def synth_utterance(style: SpeakerStyle, target_s: float, rng: np.random.Generat
     return Utterance(audio=audio, phrases=phrases, vad=vad)
 
 
-# --- WAV I/O -----------------------------------------------------------------------------------
+# --- WAV output (reading is controller.audio.ingest) -----------------------------------------
 
 def to_pcm16(audio: np.ndarray) -> np.ndarray:
     """Float samples in [-1, 1] to int16 (rounded, clipped)."""
@@ -329,27 +315,6 @@ def write_wav(path: str | Path, audio: np.ndarray, rate: int = SAMPLE_RATE_HZ) -
         w.setsampwidth(2)
         w.setframerate(rate)
         w.writeframes(to_pcm16(audio).tobytes())
-
-
-def read_wav(path: str | Path) -> tuple[np.ndarray, int]:
-    """Read a PCM16 WAV (first channel) as float32 in [-1, 1] and its rate.
-
-    Raises:
-        InputError: the file is missing, not a WAV or not 16-bit PCM.
-    """
-    path = Path(path)
-    try:
-        with wave.open(str(path), "rb") as w:
-            if w.getsampwidth() != 2:
-                raise InputError(f"{path}: expected 16-bit PCM, got {8 * w.getsampwidth()} bit")
-            rate, channels = w.getframerate(), w.getnchannels()
-            raw = w.readframes(w.getnframes())
-    except FileNotFoundError:
-        raise InputError(f"{path}: file not found") from None
-    except (wave.Error, EOFError) as exc:
-        raise InputError(f"{path}: not a readable WAV file ({exc})") from None
-    data = np.frombuffer(raw, dtype="<i2").reshape(-1, channels)[:, 0]
-    return data.astype(np.float32) / 32768.0, rate
 
 
 def sample_speech(seed: int = 0, max_s: float = 18.0) -> Utterance:

@@ -54,13 +54,16 @@ class AESpec:
 
     @property
     def widths(self) -> tuple[int, ...]:
+        """Layer widths of the whole network: the encoder, then its mirror."""
         return self.encoder + tuple(reversed(self.encoder[:-1]))
 
     @property
     def architecture(self) -> str:
+        """The widths as text, e.g. ``150-3000-180-3000-150``."""
         return "-".join(str(w) for w in self.widths)
 
     def describe(self) -> str:
+        """One-line description of the design and its training noise for the report."""
         mix = ", ".join(f"{k} {p:.2f}" for k, p in self.noise_mix)
         drop = f", input dropout {self.input_dropout:g}" if self.input_dropout else ""
         if self.still_weight:
@@ -73,6 +76,8 @@ class AESpec:
 
 class DenoisingAE(nn.Module):
     """Feed-forward autoencoder on flattened windows, optionally residual."""
+
+    drop_value: torch.Tensor  # a registered buffer (see __init__)
 
     def __init__(self, spec: AESpec, drop_value: np.ndarray) -> None:
         super().__init__()
@@ -106,9 +111,12 @@ class DenoisingAE(nn.Module):
             nn.init.zeros_(last.bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Denoise flattened windows (B, window * 3) into windows of the same shape."""
         y = self.net(x)
         if not self.spec.residual:
             return y
+        if self.skip is None:  # __init__ makes the skip path for every residual spec
+            raise RuntimeError("residual DenoisingAE has no skip layer")
         frames = x.reshape(x.shape[0], self.window, 3)
         # a frame is "dropped" when all three axes sit exactly at the zero pose
         dist = (frames - self.drop_value).abs().amax(dim=2, keepdim=True)
@@ -118,6 +126,7 @@ class DenoisingAE(nn.Module):
 
 
 def count_parameters(model: nn.Module) -> int:
+    """Total number of parameters of ``model``."""
     return int(sum(p.numel() for p in model.parameters()))
 
 
@@ -268,6 +277,7 @@ class Budget:
 
 @dataclass
 class TrainResult:
+    """A trained autoencoder with its per-epoch history and early-stopping outcome."""
     model: nn.Module
     history: list[dict] = field(default_factory=list)
     best_epoch: int = 0

@@ -7,7 +7,8 @@
 - Post-filter windows: ``window`` consecutive motion frames of one utterance (never
   straddling two), optionally with the regressor's prediction of the same frames beside them.
 
-The MFCC code is the runtime's (controller.features): one implementation for both.
+The audio conditioning and the MFCC code are the runtime's (controller.audio.conditioning,
+controller.features): one implementation for both.
 """
 
 from __future__ import annotations
@@ -39,10 +40,12 @@ class Utterance:
 
     @property
     def n(self) -> int:
+        """Number of motion frames."""
         return len(self.motion)
 
     @property
     def key(self) -> str:
+        """Unique id ``speaker/name``, as used in split lists."""
         return f"{self.speaker}/{self.name}"
 
 
@@ -59,21 +62,30 @@ class Dataset:
     meta: dict = field(default_factory=dict)
 
     def split(self, which: str) -> list[Utterance]:
+        """The utterances of split ``which`` (listed speakers or ``speaker/name`` keys)."""
         members = self.splits[which]
         return [u for u in self.utterances
                 if u.speaker in members or u.key in members]
 
     def minutes(self, which: str | None = None) -> float:
+        """Total duration in minutes of split ``which`` (all utterances if None)."""
         utts = self.utterances if which is None else self.split(which)
         return sum(u.n for u in utts) / 100.0 / 60.0
 
 
 def featurise(rec: Recording, cfg: FeatureConfig) -> Utterance:
-    """MFCC and loudness of one recording, trimmed to the motion's frame count."""
+    """MFCC and loudness of one recording, trimmed to the motion's frame count.
+
+    The audio is conditioned first exactly as the runtime conditions every source (NaN/inf
+    -> 0, clip limit, the 3 Hz DC blocker; :func:`headsync.controller.audio.condition`), so
+    the models learn from the features they will be served.
+    """
+    from headsync.controller.audio.conditioning import condition
     from headsync.controller.features import log_energy, mfcc
 
-    feats = mfcc(rec.audio, cfg)
-    energy = log_energy(rec.audio, cfg)
+    audio, _ = condition(rec.audio, name=rec.path)
+    feats = mfcc(audio, cfg)
+    energy = log_energy(audio, cfg)
     n = min(len(rec.motion), len(feats))
     vad = rec.vad[:n] if rec.vad is not None else energy_vad(energy[:n])
     motion = np.asarray(rec.motion[:n], dtype=np.float64)
@@ -118,16 +130,20 @@ class Norm:
     std: np.ndarray
 
     def apply(self, x: np.ndarray) -> np.ndarray:
+        """Normalise ``x`` to zero mean and unit std (float32)."""
         return ((np.asarray(x) - self.mean) / self.std).astype(np.float32)
 
     def invert(self, y: np.ndarray) -> np.ndarray:
+        """Undo :meth:`apply`: back to the original units (float64)."""
         return np.asarray(y, dtype=np.float64) * self.std + self.mean
 
     def to_json(self) -> dict:
+        """The mean and std as a JSON-ready dict."""
         return {"mean": [float(v) for v in self.mean], "std": [float(v) for v in self.std]}
 
     @classmethod
     def from_json(cls, d: dict) -> Norm:
+        """Inverse of :meth:`to_json`."""
         return cls(np.asarray(d["mean"], dtype=np.float64), np.asarray(d["std"], dtype=np.float64))
 
 
@@ -174,6 +190,7 @@ class FrameTable:
 
     @property
     def input_dim(self) -> int:
+        """Width of one regressor input: context frames times MFCC coefficients."""
         return self.context * self.n_mfcc
 
     def inputs(self, idx: np.ndarray) -> np.ndarray:
@@ -182,6 +199,7 @@ class FrameTable:
         return self.features[rows].reshape(len(idx), -1)
 
     def batch(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Regressor inputs and normalised motion targets of the frames ``idx``."""
         return self.inputs(idx), self.targets[idx]
 
     def split_by_utterance(self, values: np.ndarray) -> list[np.ndarray]:
@@ -231,12 +249,19 @@ class WindowTable:
         return len(self.starts)
 
     def rows(self, start_idx: np.ndarray) -> np.ndarray:
+        """Row indices into ``clean``/``pred`` (len(start_idx), window) of the windows."""
         return self.starts[start_idx][:, None] + self._offsets[None, :]
 
     def clean_windows(self, start_idx: np.ndarray) -> np.ndarray:
+        """Normalised ground-truth windows (len(start_idx), window, 3)."""
         return self.clean[self.rows(start_idx)]
 
     def pred_windows(self, start_idx: np.ndarray) -> np.ndarray:
+        """Normalised regressor-prediction windows (len(start_idx), window, 3).
+
+        Raises:
+            ValueError: the table was built without regressor predictions.
+        """
         if self.pred is None:
             raise ValueError("this table has no regressor predictions")
         return self.pred[self.rows(start_idx)]

@@ -23,12 +23,16 @@ from __future__ import annotations
 import json
 import logging
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from headsync.controller import metrics
 from headsync.core.rates import FRAME_RATE_HZ
 from headsync.models.training.data import Dataset, Norm, Utterance
+
+if TYPE_CHECKING:
+    from headsync.controller.stream import Stage
 
 log = logging.getLogger(__name__)
 
@@ -143,8 +147,8 @@ def _best_linear(clean: list[np.ndarray], noisy: list[np.ndarray], var: np.ndarr
 
     mva = {w: score(lambda w=w: moving_average(w)) for w in MVA_GRID}
     gau = {s: score(lambda s=s: gaussian(s)) for s in SIGMA_GRID}
-    w_best = min(mva, key=mva.get)
-    s_best = min(gau, key=gau.get)
+    w_best = min(mva, key=mva.__getitem__)
+    s_best = min(gau, key=gau.__getitem__)
     return {"mva_best_window": int(w_best), "mva_best_nmse": mva[w_best],
             "gaussian_best_sigma": float(s_best), "gaussian_best_nmse": gau[s_best]}
 
@@ -201,7 +205,7 @@ def _std_ratio(ref: np.ndarray, pred: np.ndarray, vad: np.ndarray) -> np.ndarray
 
 
 def _metric_row(ref: np.ndarray, pred: np.ndarray, vad: np.ndarray) -> dict:
-    m = metrics.evaluate(ref, pred, vad, FS)
+    m: dict[str, Any] = metrics.evaluate(ref, pred, vad, FS)
     m["mse_deg2"] = m["mse"] * (180.0 / np.pi) ** 2
     m["sparc_axes"] = sparc_per_axis(pred, vad)
     m["std_ratio"] = _std_ratio(ref, pred, vad).tolist()
@@ -260,7 +264,7 @@ def evaluate_models(ds: Dataset, models_dir: Path, candidates_dir: Path | None =
     target = metrics.hf_power_share(prop_all)
     match = match_hf_share(pred_all, target)
     fe = cfg.filter
-    linear = {
+    linear: dict[str, Stage] = {
         "MVA": moving_average(match.mva_window),
         "GaussianF": gaussian(match.gaussian_sigma),
         "OneEuro": OneEuroFilter(fe.one_euro.min_cutoff_hz, fe.one_euro.beta,
@@ -349,7 +353,7 @@ VARIANTS = ("ProposedF", "NonFilter", "PaperAE", "ProposedF+GV")
 
 
 def targets(results: dict) -> list[dict]:
-    """The issue's targets, checked against the results: name, ok, detail."""
+    """The targets, checked against the results: name, ok, detail."""
     rows = results["filters"]
     # PaperAE and ProposedF+GV are variants of the proposed filter (PaperAE is the same model
     # when the paper's design wins), not competitors

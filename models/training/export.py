@@ -1,7 +1,7 @@
 """ONNX export (opset 17, dynamic batch) and the JSON model card beside each model.
 
 The graph works on normalised data (input ``x``, output ``y``); the card carries the
-normalisation and the layout facts the runtime needs (COMMON.md, "Model files and cards").
+normalisation and the layout facts the runtime needs (models/README.md, "Model cards").
 Every export is checked: onnxruntime and torch must agree to ``MAX_ABS_DIFF`` on random
 inputs and on real ones, else the export fails loudly.
 """
@@ -91,7 +91,7 @@ def write_card(onnx_path: str | Path, card: dict) -> Path:
 def regressor_card(*, architecture: str, past: int, future: int, n_mfcc: int, features: dict,
                    input_norm: dict, output_norm: dict, training_data: str, metrics: dict,
                    seed: int, selection: str) -> dict:
-    """The card fields of a regressor (COMMON.md)."""
+    """The card fields of a regressor (models/README.md, "Model cards")."""
     ctx = past + 1 + future
     return {
         "kind": "regressor",
@@ -111,7 +111,7 @@ def regressor_card(*, architecture: str, past: int, future: int, n_mfcc: int, fe
 def postfilter_card(*, architecture: str, window: int, hop: int, keep_start: int,
                     keep_stop: int, norm: dict, training_data: str, metrics: dict, seed: int,
                     selection: str) -> dict:
-    """The card fields of a post-filter (COMMON.md)."""
+    """The card fields of a post-filter (models/README.md, "Model cards")."""
     return {
         "kind": "postfilter",
         "architecture": architecture,

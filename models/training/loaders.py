@@ -3,7 +3,8 @@
 Folder layout (models/README.md documents it for users)::
 
     CORPUS/corpus.json            optional: {"splits": {"train": [..], "val": [..], "test": [..]}}
-    CORPUS/<speaker>/<utt>.wav    speech, any rate / channel count (converted to 16 kHz mono)
+    CORPUS/<speaker>/<utt>.wav    speech, any rate / channel count (converted to 16 kHz mono);
+                  or .flac, .ogg, .opus, .mp3 (read as the runtime reads audio files)
     CORPUS/<speaker>/<utt>.csv           motion CSV (time,rx,ry,rz), radians
                   or <utt>.bvh           BVH with a head or neck joint (read with bvhio)
                   or <utt>.openface.csv  OpenFace 2 CSV (pose_Rx, pose_Ry, pose_Rz)
@@ -12,7 +13,7 @@ Folder layout (models/README.md documents it for users)::
 Every file is checked on its own. A bad one (missing WAV, unreadable file, NaN motion,
 durations that differ by more than :data:`MAX_DURATION_MISMATCH_S`) becomes a
 :class:`Problem` naming the file and the reason, and loading goes on without it; only when
-nothing usable is left does loading stop with an :class:`~controller.errors.InputError`.
+nothing usable is left does loading stop with an :class:`~headsync.core.errors.InputError`.
 """
 
 from __future__ import annotations
@@ -25,10 +26,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.io import wavfile
-from scipy.signal import resample_poly
 from scipy.spatial.transform import Rotation
 
+from headsync.controller.audio.ingest import AUDIO_SUFFIXES, read_audio, read_conditioned
 from headsync.core.errors import InputError
 from headsync.core.rates import FRAME_RATE_HZ, HOP_SAMPLES, SAMPLE_RATE_HZ
 
@@ -51,7 +51,10 @@ class Problem:
 
 @dataclass
 class Recording:
-    """One utterance: 16 kHz mono audio with its 100 Hz head rotation (n, 3) in radians."""
+    """One utterance: 16 kHz mono audio with its 100 Hz head rotation (n, 3) in radians.
+
+    ``audio`` is as read (downmixed, resampled), not yet conditioned: the features do that.
+    """
 
     speaker: str
     name: str
@@ -78,38 +81,34 @@ class RawCorpus:
 
 
 def read_wav(path: str | Path) -> np.ndarray:
-    """Read a WAV as 16 kHz mono float32 in [-1, 1]; other rates/channels are converted.
+    """The samples the models learn from for an audio file: 16 kHz mono float32, read and
+    conditioned exactly as ``headsync predict`` and ``headsync run`` read a file
+    (:func:`headsync.controller.audio.ingest.read_conditioned`).
+
+    :func:`load_recording` keeps the audio unconditioned and
+    :func:`headsync.models.training.data.featurise` conditions it before the MFCC; the
+    conditioning is causal, so both give these samples on the frames that are kept.
 
     Raises:
-        InputError: unreadable or empty file, unsupported sample format.
+        InputError: unreadable, truncated or empty file (the message names it).
     """
-    path = Path(path)
-    try:
-        rate, data = wavfile.read(path)
-    except (OSError, ValueError, EOFError) as exc:
-        raise InputError(f"{path}: unreadable WAV ({exc})") from None
-    if data.size == 0:
-        raise InputError(f"{path}: WAV holds no samples")
-    if data.dtype == np.uint8:
-        audio = (data.astype(np.float32) - 128.0) / 128.0
-    elif np.issubdtype(data.dtype, np.integer):
-        audio = data.astype(np.float32) / float(np.iinfo(data.dtype).max)
-    elif np.issubdtype(data.dtype, np.floating):
-        audio = data.astype(np.float32)
-    else:
-        raise InputError(f"{path}: unsupported WAV sample format {data.dtype}")
-    if audio.ndim == 2:
-        log.info("%s: %d channels, downmixing to mono", path, audio.shape[1])
-        audio = audio.mean(axis=1)
-    if not np.all(np.isfinite(audio)):
-        raise InputError(f"{path}: WAV contains NaN or inf samples")
-    if rate != SAMPLE_RATE_HZ:
-        from math import gcd
+    return read_conditioned(path)
 
-        g = gcd(int(rate), SAMPLE_RATE_HZ)
-        log.info("%s: resampling audio from %d Hz to %d Hz", path, rate, SAMPLE_RATE_HZ)
-        audio = resample_poly(audio, SAMPLE_RATE_HZ // g, int(rate) // g).astype(np.float32)
-    return audio
+
+def _read_utterance_audio(path: Path) -> np.ndarray:
+    """An utterance's audio as 16 kHz mono float32 (any format the ingest reads), not yet
+    conditioned. The conversion line is logged at debug level: a corpus holds hundreds of
+    files."""
+    return read_audio(path, log_level=logging.DEBUG)[0]
+
+
+def find_audio(folder: Path, name: str) -> Path | None:
+    """The audio file of utterance ``name`` in ``folder`` (``.wav`` first), or None."""
+    for suffix in AUDIO_SUFFIXES:
+        p = folder / (name + suffix)
+        if p.exists():
+            return p
+    return None
 
 
 # --- motion ---------------------------------------------------------------------------------
@@ -229,6 +228,8 @@ def read_bvh_head(path: str | Path) -> np.ndarray:
             raise InputError(f"{path}: joint {joint.Name} has NaN or inf rotations")
         r = Rotation.from_quat(q)
         rot = r if rot is None else rot * r
+    if rot is None:
+        raise InputError(f"{path}: no head/neck joint to take the rotation from")
     rotvec = rot.as_rotvec()
     log.debug("%s: head from joints %s, %d frames at %.4g Hz", path,
               "->".join(j.Name for j in chain), n, 1.0 / container.FrameTime)
@@ -314,13 +315,15 @@ def load_recording(speaker: str, motion_path: Path, kind: str) -> Recording:
         InputError: the reason this utterance cannot be used.
     """
     name = _split_name(motion_path)[0]
-    wav = motion_path.with_name(name + ".wav")
-    if not wav.exists():
-        raise InputError(f"missing WAV {wav.name} for motion file {motion_path.name}")
+    wav = find_audio(motion_path.parent, name)
+    if wav is None:
+        others = ", ".join(s for s in AUDIO_SUFFIXES if s != ".wav")
+        raise InputError(f"missing WAV {name}.wav (or {others}) for motion file "
+                         f"{motion_path.name}")
     motion = _read_motion(motion_path, kind)
     if not np.all(np.isfinite(motion)):
         raise InputError("motion contains NaN or inf")
-    audio = read_wav(wav)
+    audio = _read_utterance_audio(wav)
     motion_s = len(motion) / FRAME_RATE_HZ
     audio_s = len(audio) / SAMPLE_RATE_HZ
     if abs(motion_s - audio_s) > MAX_DURATION_MISMATCH_S:
@@ -403,9 +406,9 @@ def load_corpus(root: str | Path, progress: bool = False) -> RawCorpus:
                 motion_names.add(name)
                 items.append((speaker, p, kind))
         for p in files:
-            if p.suffix.lower() == ".wav" and p.stem not in motion_names:
-                problems.append(Problem(str(p), "WAV without a motion file "
-                                        "(.csv, .bvh or .openface.csv)"))
+            if p.suffix.lower() in AUDIO_SUFFIXES and p.stem not in motion_names:
+                problems.append(Problem(str(p), f"{AUDIO_SUFFIXES[p.suffix.lower()]} without "
+                                        "a motion file (.csv, .bvh or .openface.csv)"))
     recordings: list[Recording] = []
     iterator = items
     if progress:
@@ -423,8 +426,8 @@ def load_corpus(root: str | Path, progress: bool = False) -> RawCorpus:
                 reason = f"line {m.group(1)}: {reason[m.end():]}" if m else \
                     reason.lstrip(": ")
             problems.append(Problem(str(path), reason))
-    for p in problems:
-        log.warning("skipping %s", p)
+    for problem in problems:
+        log.warning("skipping %s", problem)
     if not recordings:
         listed = "; ".join(str(p) for p in problems[:5]) or "no motion files found"
         raise InputError(f"{root}: no usable recordings ({listed})")

@@ -41,6 +41,7 @@ class RegSpec:
     label: str = "mlp-512x2"
 
     def describe(self, n_mfcc: int = 13) -> str:
+        """One-line description of the architecture for the report."""
         ctx = self.past + 1 + self.future
         if self.kind == "mlp":
             widths = "-".join(str(w) for w in (ctx * n_mfcc, *self.hidden, 3))
@@ -83,6 +84,7 @@ class FrameRegressor(nn.Module):
             raise ValueError(f"unknown regressor kind {spec.kind!r}")
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Map stacked MFCC contexts (B, context * n_mfcc) to rotation vectors (B, 3)."""
         if self.conv is None:
             return self.head(x)
         frames = x.reshape(x.shape[0], self.context, self.n_mfcc).transpose(1, 2)

@@ -4,7 +4,7 @@ Inputs (all in ``models/report_data/``): ``training.json`` (selection and timing
 by ``headsync train``), ``study.json`` (Tables 1-2), ``results.json`` (test-split evaluation
 of the shipped models, written by :func:`models.training.evaluate.evaluate_models`) and,
 when the corpus module can compute it, the corpus statistics against the real reference.
-Misses of the issue's targets are listed at the top, never left out.
+Misses of the targets are listed at the top, never left out.
 """
 
 from __future__ import annotations
@@ -208,7 +208,7 @@ def _missed_targets_explained(results: dict, missed: list[dict]) -> list[str]:
         ccas = [r["local_cca"] for r in rows.values()]
         out.append(
             "- Local CCA (first canonical correlation of two 3-D signals over 50 frames, as "
-            f"issue 2 specifies it) spans only {min(ccas):.3f}..{max(ccas):.3f} over all rows: "
+            f"the paper defines it) spans only {min(ccas):.3f}..{max(ccas):.3f} over all rows: "
             "within 500 ms smooth motion is nearly linear and two 3-D lines always correlate, "
             "so the smoothest output wins and the metric cannot rank filters here.")
     if "denoising (gaussian)" in names:

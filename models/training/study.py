@@ -31,8 +31,9 @@ log = logging.getLogger(__name__)
 
 PAPER_MIX = (("dropout", 0.5), ("gaussian", 0.5))
 INPUT_DROPOUT = 0.2
-TABLE1 = [((150, 300, 60), 0.0), ((150, 300, 60), INPUT_DROPOUT),
-          ((150, 3000, 3000), 0.0), ((150, 3000, 3000), INPUT_DROPOUT)]
+TABLE1: list[tuple[tuple[int, ...], float]] = [
+    ((150, 300, 60), 0.0), ((150, 300, 60), INPUT_DROPOUT),
+    ((150, 3000, 3000), 0.0), ((150, 3000, 3000), INPUT_DROPOUT)]
 TABLE2_MIDDLE = (60, 120, 180, 300, 3000)
 
 
@@ -47,6 +48,7 @@ class StudyBudget:
     eval_windows: int = 3000
 
     def budget(self) -> Budget:
+        """The training :class:`Budget` for one study row (no early stopping)."""
         return Budget(max_epochs=self.max_epochs, max_seconds=self.max_seconds,
                       patience=self.max_epochs, batch_size=self.batch_size, lr=1e-4,
                       examples_per_epoch=self.examples_per_epoch)

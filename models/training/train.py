@@ -36,13 +36,22 @@ from headsync.models.training.autoencoder import (
     AESpec,
     Budget,
     DenoisingAE,
+    FixedSet,
     TrainResult,
     count_parameters,
+    evaluate_sets,
     fixed_sets,
     low_latency_row_weights,
     train_autoencoder,
 )
-from headsync.models.training.data import Dataset, FrameTable, Norm, WindowTable, fit_norm
+from headsync.models.training.data import (
+    Dataset,
+    FrameTable,
+    Norm,
+    Utterance,
+    WindowTable,
+    fit_norm,
+)
 from headsync.models.training.regressor import RegSpec, predict_table, train_regressor
 
 log = logging.getLogger(__name__)
@@ -86,6 +95,7 @@ class Plan:
 
     @classmethod
     def quick_plan(cls, seed: int = 0, threads: int = 2) -> Plan:
+        """Tiny budgets and small candidates: the whole pipeline in well under a minute."""
         tiny = Budget(max_epochs=2, max_seconds=10, patience=2, batch_size=128, lr=1e-3,
                       examples_per_epoch=2000)
         return cls(quick=True, seed=seed, threads=threads, reg_budget=tiny,
@@ -97,6 +107,8 @@ class Plan:
                        RegSpec("conv", (32,), 0.1, channels=8, label="conv8-32")))
 
     def with_epochs(self, epochs: int | None) -> Plan:
+        """This plan with its epoch caps set to ``epochs`` (None: unchanged); the
+        cross-fitting cap is kept within 1..6."""
         if epochs is None:
             return self
         return replace(self, reg_budget=replace(self.reg_budget, max_epochs=epochs),
@@ -120,6 +132,8 @@ def ae_candidates(quick: bool) -> list[AESpec]:
 
 @dataclass
 class Stage:
+    """One timed step of the run, as the summary lists it."""
+
     name: str
     seconds: float
     detail: str
@@ -127,6 +141,8 @@ class Stage:
 
 @dataclass
 class TrainSummary:
+    """What a run did, written to ``report_data/training.json`` and read by the report."""
+
     out: str
     corpus: str
     minutes: dict[str, float]
@@ -137,6 +153,7 @@ class TrainSummary:
     total_seconds: float = 0.0
 
     def to_json(self) -> dict:
+        """The summary as plain JSON types."""
         d = asdict(self)
         return d
 
@@ -214,6 +231,366 @@ def _training_data_text(ds: Dataset) -> str:
             f"{', '.join(s['val'])}; test {', '.join(s['test'])} (held out)")
 
 
+@dataclass
+class _Inputs:
+    """What every stage reads: the splits, the normalisations fitted on the train speakers
+    and the run's settings."""
+
+    ds: Dataset
+    plan: Plan
+    progress: bool
+    train: list[Utterance]
+    val: list[Utterance]
+    mfcc_norm: Norm
+    motion_norm: Norm
+    drop_value: np.ndarray
+    training_data: str
+    features: dict
+
+    @property
+    def seed(self) -> int:
+        return self.plan.seed
+
+    def frames(self, utts: list[Utterance], spec: RegSpec) -> FrameTable:
+        """The regressor's frame table of ``utts`` with the context of ``spec``."""
+        return FrameTable(utts, spec.past, spec.future, self.mfcc_norm, self.motion_norm)
+
+
+@dataclass
+class _Regressors:
+    """The regressor candidates, the one chosen, and the low-latency regressor."""
+
+    results: dict[str, TrainResult]
+    best_spec: RegSpec
+    ll_spec: RegSpec
+    ll: TrainResult
+
+    @property
+    def best(self) -> TrainResult:
+        return self.results[self.best_spec.label]
+
+
+@dataclass
+class _RegressorErrors:
+    """Regressor outputs (raw motion units) the post-filters train and validate on."""
+
+    xfit: list[np.ndarray]
+    xfit_ll: list[np.ndarray]
+    val_pred: list[np.ndarray]
+    val_pred_ll: list[np.ndarray]
+
+
+@dataclass
+class _PostfilterChoice:
+    """The post-filter candidates and the one chosen, with the validation windows the
+    exports are checked on."""
+
+    results: dict[str, TrainResult]
+    scores: dict[str, dict[str, float]]
+    specs: dict[str, AESpec]
+    chosen: str
+    val_table: WindowTable
+
+    @property
+    def chosen_spec(self) -> AESpec:
+        return self.specs[self.chosen]
+
+
+@dataclass
+class _LowLatencyPostfilter:
+    """The chosen design trained for the low-latency runtime."""
+
+    spec: AESpec
+    result: TrainResult
+    val_table: WindowTable
+
+
+@dataclass
+class _Postfilters:
+    """Both post-filter stages' results."""
+
+    choice: _PostfilterChoice
+    low_latency: _LowLatencyPostfilter
+
+
+def _prepare_folders(out: Path, candidates_dir: Path | None) -> tuple[Path, Path, Path]:
+    """Create the output folders.
+
+    Returns:
+        ``(out, report_data, candidates)``.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    data_dir = out / "report_data"
+    data_dir.mkdir(exist_ok=True)
+    cand_dir = candidates_dir or data_dir / "candidates"
+    cand_dir.mkdir(parents=True, exist_ok=True)
+    return out, data_dir, cand_dir
+
+
+def _fit_inputs(ds: Dataset, plan: Plan, progress: bool) -> _Inputs:
+    """Normalisations from the train speakers only, so validation and test stay unseen."""
+    train, val = ds.split("train"), ds.split("val")
+    mfcc_norm = fit_norm([u.mfcc for u in train])
+    motion_norm = fit_norm(_motions(train))
+    # a dropped frame is motion 0 (the head at rest), in the normalised units the AE sees
+    drop_value = ((0.0 - motion_norm.mean) / motion_norm.std).astype(np.float32)
+    return _Inputs(ds=ds, plan=plan, progress=progress, train=train, val=val,
+                   mfcc_norm=mfcc_norm, motion_norm=motion_norm, drop_value=drop_value,
+                   training_data=_training_data_text(ds), features=_feature_dict(ds.features))
+
+
+def _train_regressor_candidates(inp: _Inputs) -> dict[str, TrainResult]:
+    """Train every regressor candidate of the plan on the train speakers.
+
+    Returns:
+        ``{label: result}`` in the plan's order.
+    """
+    results: dict[str, TrainResult] = {}
+    for i, spec in enumerate(inp.plan.reg_candidates):
+        results[spec.label] = train_regressor(
+            spec, inp.frames(inp.train, spec), inp.frames(inp.val, spec), inp.plan.reg_budget,
+            seed=inp.seed + i, progress=inp.progress)
+    return results
+
+
+def _regressor_selection_record(inp: _Inputs, results: dict[str, TrainResult],
+                                chosen: str) -> dict:
+    """The ``selection.regressor`` entry of the summary: every candidate and the choice."""
+    n_mfcc = inp.train[0].mfcc.shape[1]
+    record: dict = {
+        k: {"val_nmse": r.best_val, "epochs": r.best_epoch, "seconds": round(r.seconds, 1),
+            "stopped": r.stopped, "architecture": s.describe(n_mfcc),
+            "params": count_parameters(r.model)}
+        for (k, r), s in zip(results.items(), inp.plan.reg_candidates, strict=True)}
+    record["chosen"] = chosen
+    return record
+
+
+def _select_regressor(inp: _Inputs, summary: TrainSummary
+                      ) -> tuple[dict[str, TrainResult], RegSpec]:
+    """Train the regressor candidates and keep the lowest validation error.
+
+    Returns:
+        The candidates' results and the chosen spec (recorded in ``summary``).
+    """
+    with _Timer(summary, "regressor selection") as tm:
+        results = _train_regressor_candidates(inp)
+        best_label = min(results, key=lambda k: results[k].best_val)
+        tm.detail = ", ".join(f"{k} {r.best_val:.3f}" for k, r in results.items()) + \
+            f" -> {best_label}"
+    summary.selection["regressor"] = _regressor_selection_record(inp, results, best_label)
+    return results, next(s for s in inp.plan.reg_candidates if s.label == best_label)
+
+
+def _train_low_latency_regressor(inp: _Inputs, best_spec: RegSpec, summary: TrainSummary
+                                 ) -> tuple[RegSpec, TrainResult]:
+    """Train the winning family with the low-latency context (little look-ahead)."""
+    ll_spec = replace(best_spec, past=LOW_LATENCY_PAST, future=LOW_LATENCY_FUTURE,
+                      label=f"{best_spec.label}-ll")
+    with _Timer(summary, "low-latency regressor") as tm:
+        ll_res = train_regressor(ll_spec, inp.frames(inp.train, ll_spec),
+                                 inp.frames(inp.val, ll_spec), inp.plan.reg_budget,
+                                 seed=inp.seed + 10, progress=inp.progress)
+        tm.detail = f"{ll_spec.label} val {ll_res.best_val:.3f}"
+    return ll_spec, ll_res
+
+
+def _train_regressors(inp: _Inputs, summary: TrainSummary) -> _Regressors:
+    """Regressor stage: choose the family on validation, then its low-latency variant."""
+    results, best_spec = _select_regressor(inp, summary)
+    ll_spec, ll_res = _train_low_latency_regressor(inp, best_spec, summary)
+    return _Regressors(results=results, best_spec=best_spec, ll_spec=ll_spec, ll=ll_res)
+
+
+def _regressor_errors(inp: _Inputs, regs: _Regressors, summary: TrainSummary
+                      ) -> _RegressorErrors:
+    """The regressors' own outputs for the post-filters.
+
+    Training utterances get cross-fitted predictions (by models that did not see their
+    speaker) so the post-filter learns errors like those on unseen speakers; validation
+    utterances get the shipped regressors' predictions.
+    """
+    with _Timer(summary, "cross-fitted regressor errors") as tm:
+        xfit = crossfit_predictions(regs.best_spec, inp.ds, inp.mfcc_norm, inp.motion_norm,
+                                    inp.plan.crossfit_budget, inp.seed, inp.progress)
+        xfit_ll = crossfit_predictions(regs.ll_spec, inp.ds, inp.mfcc_norm, inp.motion_norm,
+                                       inp.plan.crossfit_budget, inp.seed + 50, inp.progress)
+        val_pred = _predict_utts(regs.best.model, regs.best_spec, inp.val, inp.mfcc_norm,
+                                 inp.motion_norm)
+        val_pred_ll = _predict_utts(regs.ll.model, regs.ll_spec, inp.val, inp.mfcc_norm,
+                                    inp.motion_norm)
+        tm.detail = "2 folds of training speakers, paper and low-latency regressors"
+    return _RegressorErrors(xfit=xfit, xfit_ll=xfit_ll, val_pred=val_pred,
+                            val_pred_ll=val_pred_ll)
+
+
+def _window_tables(inp: _Inputs, train_preds: list[np.ndarray], val_preds: list[np.ndarray],
+                   seed: int) -> tuple[WindowTable, WindowTable, list[FixedSet]]:
+    """Post-filter training and validation windows, and the fixed validation sets.
+
+    Returns:
+        ``(train_table, val_table, val_sets)``.
+    """
+    train_table = WindowTable(_motions(inp.train), inp.motion_norm, WINDOW, preds=train_preds)
+    val_table = WindowTable(_motions(inp.val), inp.motion_norm, WINDOW, preds=val_preds)
+    val_sets = fixed_sets(val_table, VAL_KINDS, inp.drop_value, hop=5, seed=seed,
+                          max_windows=4000)
+    return train_table, val_table, val_sets
+
+
+def _train_postfilter_candidates(inp: _Inputs, train_table: WindowTable,
+                                 val_sets: list[FixedSet]
+                                 ) -> tuple[dict[str, TrainResult], dict[str, dict[str, float]]]:
+    """Train every post-filter design and score it on each validation set.
+
+    Returns:
+        ``({label: result}, {label: {noise kind: validation nMSE}})``.
+    """
+    # scores weighted by each channel's inverse variance, as the training loss is
+    inv_var = torch.from_numpy(1.0 / np.maximum(train_table.clean.var(axis=0), 1e-8)).float()
+    results: dict[str, TrainResult] = {}
+    scores: dict[str, dict[str, float]] = {}
+    for i, spec in enumerate(ae_candidates(inp.plan.quick)):
+        results[spec.label] = train_autoencoder(
+            spec, train_table, val_sets, inp.drop_value, inp.plan.ae_budget,
+            seed=inp.seed + 20 + i, progress=inp.progress)
+        scores[spec.label] = evaluate_sets(results[spec.label].model, val_sets, inv_var)
+    return results, scores
+
+
+def _postfilter_selection_record(pfs: _PostfilterChoice) -> dict:
+    """The ``selection.postfilter`` entry of the summary: every design and the choice."""
+    record: dict = {
+        k: {"val_nmse": {kk: round(vv, 5) for kk, vv in pfs.scores[k].items()},
+            "val_mean": float(np.mean(list(pfs.scores[k].values()))),
+            "epochs": r.best_epoch, "seconds": round(r.seconds, 1), "stopped": r.stopped,
+            "architecture": pfs.specs[k].describe(), "params": count_parameters(r.model)}
+        for k, r in pfs.results.items()}
+    record["chosen"] = pfs.chosen
+    return record
+
+
+def _select_postfilter(inp: _Inputs, errors: _RegressorErrors, summary: TrainSummary
+                       ) -> _PostfilterChoice:
+    """Train the post-filter designs on the cross-fitted errors and keep the best one on
+    validation (:func:`_selection_score`)."""
+    train_table, val_table, val_sets = _window_tables(inp, errors.xfit, errors.val_pred,
+                                                      seed=inp.seed + 7)
+    with _Timer(summary, "post-filter selection") as tm:
+        results, scores = _train_postfilter_candidates(inp, train_table, val_sets)
+        chosen = min(scores, key=lambda k: _selection_score(scores[k]))
+        tm.detail = ", ".join(f"{k} {_selection_score(v):.3f}"
+                              for k, v in scores.items()) + f" -> {chosen}"
+    pfs = _PostfilterChoice(results=results, scores=scores,
+                            specs={s.label: s for s in ae_candidates(inp.plan.quick)},
+                            chosen=chosen, val_table=val_table)
+    summary.selection["postfilter"] = _postfilter_selection_record(pfs)
+    return pfs
+
+
+def _train_low_latency_postfilter(inp: _Inputs, errors: _RegressorErrors,
+                                  choice: _PostfilterChoice, summary: TrainSummary
+                                  ) -> _LowLatencyPostfilter:
+    """Train the chosen design on the low-latency regressor's errors, its loss weighted to
+    the rows the low-latency runtime keeps."""
+    layout = LOW_LATENCY_LAYOUT
+    spec = replace(choice.chosen_spec, label=f"{choice.chosen}-lowlatency",
+                   row_weights=low_latency_row_weights(
+                       WINDOW, layout["keep_start"], layout["keep_stop"]))
+    with _Timer(summary, "low-latency post-filter") as tm:
+        train_table, val_table, val_sets = _window_tables(
+            inp, errors.xfit_ll, errors.val_pred_ll, seed=inp.seed + 8)
+        result = train_autoencoder(spec, train_table, val_sets, inp.drop_value,
+                                   inp.plan.ae_budget, seed=inp.seed + 30,
+                                   progress=inp.progress)
+        tm.detail = f"{spec.label} val {result.best_val:.3f} (rows 44..49 weighted)"
+    return _LowLatencyPostfilter(spec=spec, result=result, val_table=val_table)
+
+
+def _train_postfilters(inp: _Inputs, errors: _RegressorErrors, summary: TrainSummary
+                       ) -> _Postfilters:
+    """Post-filter stage: choose the design on validation, then its low-latency variant."""
+    choice = _select_postfilter(inp, errors, summary)
+    return _Postfilters(choice=choice,
+                        low_latency=_train_low_latency_postfilter(inp, errors, choice, summary))
+
+
+def _export_regressors(inp: _Inputs, regs: _Regressors, out: Path,
+                       summary: TrainSummary) -> None:
+    """Export both regressors to ONNX with their cards, each checked against torch on real
+    validation inputs; recorded in ``summary.models``."""
+    n_mfcc = inp.train[0].mfcc.shape[1]
+    sel_text = (f"chosen on validation speakers ({', '.join(inp.ds.splits['val'])}) among "
+                f"{', '.join(regs.results)}")
+    for name, spec, res in (("regressor", regs.best_spec, regs.best),
+                            ("regressor_lowlatency", regs.ll_spec, regs.ll)):
+        table = inp.frames(inp.val, spec)
+        model = res.model
+        path = export.export_onnx(model, out / f"{name}.onnx", table.input_dim)
+        diffs = export.verify_export(model, path, table.inputs(
+            np.arange(0, len(table), max(1, len(table) // 512))[:512]), seed=inp.seed)
+        export.write_card(path, export.regressor_card(
+            architecture=spec.describe(n_mfcc), past=spec.past, future=spec.future,
+            n_mfcc=n_mfcc, features=inp.features, input_norm=inp.mfcc_norm.to_json(),
+            output_norm=inp.motion_norm.to_json(), training_data=inp.training_data,
+            metrics={"val_nmse": round(res.best_val, 5), "best_epoch": res.best_epoch,
+                     "onnx_vs_torch_max_abs": diffs, "params": count_parameters(model)},
+            seed=inp.seed, selection=sel_text))
+        summary.models[name] = {"path": str(path), "val_nmse": res.best_val,
+                                "architecture": spec.describe(n_mfcc),
+                                "onnx_vs_torch": diffs, "bytes": path.stat().st_size}
+
+
+def _export_postfilters(inp: _Inputs, pfs: _Postfilters, out: Path, cand_dir: Path,
+                        summary: TrainSummary) -> None:
+    """Export both post-filters (and the paper's design when another won, for the report's
+    comparison row) to ONNX with their cards, each checked against torch."""
+    choice, ll = pfs.choice, pfs.low_latency
+    on = "the regressor's output" if "regressor" in choice.scores[choice.chosen] else \
+        "the mean over noise kinds"
+    ae_sel = f"design chosen on validation MSE on {on} among {', '.join(choice.results)}"
+    exports = [("postfilter", choice.results[choice.chosen], choice.chosen_spec, PAPER_LAYOUT,
+                out, choice.val_table),
+               ("postfilter_lowlatency", ll.result, ll.spec, LOW_LATENCY_LAYOUT, out,
+                ll.val_table)]
+    if "paper" in choice.results and choice.chosen != "paper":  # else postfilter.onnx is it
+        exports.append(("postfilter_paperdesign", choice.results["paper"],
+                        choice.specs["paper"], PAPER_LAYOUT, cand_dir, choice.val_table))
+    for name, res, spec, layout, folder, table in exports:
+        path = export.export_onnx(res.model, folder / f"{name}.onnx", WINDOW * 3)
+        real = table.clean_windows(table.grid(10)[:512]).reshape(-1, WINDOW * 3)
+        diffs = export.verify_export(res.model, path, real, seed=inp.seed)
+        export.write_card(path, export.postfilter_card(
+            architecture=spec.describe(), window=layout["window"], hop=layout["hop"],
+            keep_start=layout["keep_start"], keep_stop=layout["keep_stop"],
+            norm=inp.motion_norm.to_json(), training_data=inp.training_data,
+            metrics={"val_nmse": {k: round(v, 5) for k, v in res.history[
+                res.best_epoch - 1].items() if k.startswith("val_")},
+                "best_epoch": res.best_epoch, "onnx_vs_torch_max_abs": diffs,
+                "params": count_parameters(res.model)},
+            seed=inp.seed, selection=ae_sel))
+        summary.models[name] = {"path": str(path), "val_nmse": res.best_val,
+                                "architecture": spec.describe(), "onnx_vs_torch": diffs,
+                                "bytes": path.stat().st_size}
+
+
+def _export_models(inp: _Inputs, regs: _Regressors, pfs: _Postfilters, out: Path,
+                   cand_dir: Path, summary: TrainSummary) -> None:
+    """Export stage: every model to ONNX + card, checked against torch."""
+    with _Timer(summary, "export + checks") as tm:
+        _export_regressors(inp, regs, out, summary)
+        _export_postfilters(inp, pfs, out, cand_dir, summary)
+        total = sum(summary.models[n]["bytes"] for n in SHIPPED)
+        tm.detail = f"4 shipped models, {total / 1e6:.1f} MB"
+
+
+def _write_summary(summary: TrainSummary, data_dir: Path, t_start: float) -> None:
+    """Stamp the total time and write ``training.json`` (read by the report)."""
+    summary.total_seconds = round(time.perf_counter() - t_start, 1)
+    (data_dir / "training.json").write_text(json.dumps(summary.to_json(), indent=1) + "\n")
+
+
 def run_training(ds: Dataset, out: Path, plan: Plan, progress: bool = True,
                  candidates_dir: Path | None = None) -> TrainSummary:
     """Train, select and export the four shipped models from a loaded dataset.
@@ -231,159 +608,16 @@ def run_training(ds: Dataset, out: Path, plan: Plan, progress: bool = True,
     """
     t_start = time.perf_counter()
     torch.set_num_threads(plan.threads)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    data_dir = out / "report_data"
-    data_dir.mkdir(exist_ok=True)
-    cand_dir = candidates_dir or data_dir / "candidates"
-    cand_dir.mkdir(parents=True, exist_ok=True)
+    out, data_dir, cand_dir = _prepare_folders(out, candidates_dir)
     summary = TrainSummary(out=str(out), corpus=ds.root,
                            minutes={k: round(ds.minutes(k), 2) for k in ("train", "val", "test")},
                            problems=[str(p) for p in ds.problems])
-    train, val = ds.split("train"), ds.split("val")
-    mfcc_norm = fit_norm([u.mfcc for u in train])
-    motion_norm = fit_norm(_motions(train))
-    drop_value = ((0.0 - motion_norm.mean) / motion_norm.std).astype(np.float32)
-    seed = plan.seed
-    text = _training_data_text(ds)
-    features = _feature_dict(ds.features)
-
-    # --- regressor: pick the family on validation ------------------------------------------
-    reg_results: dict[str, TrainResult] = {}
-    with _Timer(summary, "regressor selection") as tm:
-        for i, spec in enumerate(plan.reg_candidates):
-            t_train = FrameTable(train, spec.past, spec.future, mfcc_norm, motion_norm)
-            t_val = FrameTable(val, spec.past, spec.future, mfcc_norm, motion_norm)
-            reg_results[spec.label] = train_regressor(spec, t_train, t_val, plan.reg_budget,
-                                                      seed=seed + i, progress=progress)
-        best_label = min(reg_results, key=lambda k: reg_results[k].best_val)
-        tm.detail = ", ".join(f"{k} {r.best_val:.3f}" for k, r in reg_results.items()) + \
-            f" -> {best_label}"
-    best_spec = next(s for s in plan.reg_candidates if s.label == best_label)
-    summary.selection["regressor"] = {
-        k: {"val_nmse": r.best_val, "epochs": r.best_epoch, "seconds": round(r.seconds, 1),
-            "stopped": r.stopped, "architecture": s.describe(train[0].mfcc.shape[1]),
-            "params": count_parameters(r.model)}
-        for (k, r), s in zip(reg_results.items(), plan.reg_candidates, strict=True)}
-    summary.selection["regressor"]["chosen"] = best_label
-    reg_model = reg_results[best_label].model
-
-    ll_spec = replace(best_spec, past=LOW_LATENCY_PAST, future=LOW_LATENCY_FUTURE,
-                      label=f"{best_spec.label}-ll")
-    with _Timer(summary, "low-latency regressor") as tm:
-        t_train = FrameTable(train, ll_spec.past, ll_spec.future, mfcc_norm, motion_norm)
-        t_val = FrameTable(val, ll_spec.past, ll_spec.future, mfcc_norm, motion_norm)
-        ll_res = train_regressor(ll_spec, t_train, t_val, plan.reg_budget, seed=seed + 10,
-                                 progress=progress)
-        tm.detail = f"{ll_spec.label} val {ll_res.best_val:.3f}"
-
-    # --- the regressors' own errors for the post-filter ------------------------------------
-    with _Timer(summary, "cross-fitted regressor errors") as tm:
-        xfit = crossfit_predictions(best_spec, ds, mfcc_norm, motion_norm,
-                                    plan.crossfit_budget, seed, progress)
-        xfit_ll = crossfit_predictions(ll_spec, ds, mfcc_norm, motion_norm,
-                                       plan.crossfit_budget, seed + 50, progress)
-        val_pred = _predict_utts(reg_model, best_spec, val, mfcc_norm, motion_norm)
-        val_pred_ll = _predict_utts(ll_res.model, ll_spec, val, mfcc_norm, motion_norm)
-        tm.detail = "2 folds of training speakers, paper and low-latency regressors"
-
-    ae_train = WindowTable(_motions(train), motion_norm, WINDOW, preds=xfit)
-    ae_val = WindowTable(_motions(val), motion_norm, WINDOW, preds=val_pred)
-    val_sets = fixed_sets(ae_val, VAL_KINDS, drop_value, hop=5, seed=seed + 7,
-                          max_windows=4000)
-
-    # --- post-filter designs ---------------------------------------------------------------
-    ae_results: dict[str, TrainResult] = {}
-    from headsync.models.training.autoencoder import evaluate_sets
-
-    inv_var = torch.from_numpy(1.0 / np.maximum(ae_train.clean.var(axis=0), 1e-8)).float()
-    ae_val_scores: dict[str, dict[str, float]] = {}
-    with _Timer(summary, "post-filter selection") as tm:
-        for i, spec in enumerate(ae_candidates(plan.quick)):
-            ae_results[spec.label] = train_autoencoder(
-                spec, ae_train, val_sets, drop_value, plan.ae_budget, seed=seed + 20 + i,
-                progress=progress)
-            ae_val_scores[spec.label] = evaluate_sets(ae_results[spec.label].model, val_sets,
-                                                      inv_var)
-        chosen = min(ae_val_scores, key=lambda k: _selection_score(ae_val_scores[k]))
-        tm.detail = ", ".join(f"{k} {_selection_score(v):.3f}"
-                              for k, v in ae_val_scores.items()) + f" -> {chosen}"
-    specs = {s.label: s for s in ae_candidates(plan.quick)}
-    summary.selection["postfilter"] = {
-        k: {"val_nmse": {kk: round(vv, 5) for kk, vv in ae_val_scores[k].items()},
-            "val_mean": float(np.mean(list(ae_val_scores[k].values()))),
-            "epochs": r.best_epoch, "seconds": round(r.seconds, 1), "stopped": r.stopped,
-            "architecture": specs[k].describe(), "params": count_parameters(r.model)}
-        for k, r in ae_results.items()}
-    summary.selection["postfilter"]["chosen"] = chosen
-    chosen_spec = specs[chosen]
-
-    ll_layout = LOW_LATENCY_LAYOUT
-    ll_ae_spec = replace(chosen_spec, label=f"{chosen}-lowlatency",
-                         row_weights=low_latency_row_weights(
-                             WINDOW, ll_layout["keep_start"], ll_layout["keep_stop"]))
-    with _Timer(summary, "low-latency post-filter") as tm:
-        ll_train = WindowTable(_motions(train), motion_norm, WINDOW, preds=xfit_ll)
-        ll_val = WindowTable(_motions(val), motion_norm, WINDOW, preds=val_pred_ll)
-        ll_sets = fixed_sets(ll_val, VAL_KINDS, drop_value, hop=5, seed=seed + 8,
-                             max_windows=4000)
-        ll_ae = train_autoencoder(ll_ae_spec, ll_train, ll_sets, drop_value, plan.ae_budget,
-                                  seed=seed + 30, progress=progress)
-        tm.detail = f"{ll_ae_spec.label} val {ll_ae.best_val:.3f} (rows 44..49 weighted)"
-
-    # --- export -----------------------------------------------------------------------------
-    with _Timer(summary, "export + checks") as tm:
-        n_mfcc = train[0].mfcc.shape[1]
-        real_reg = FrameTable(val, best_spec.past, best_spec.future, mfcc_norm, motion_norm)
-        real_ll = FrameTable(val, ll_spec.past, ll_spec.future, mfcc_norm, motion_norm)
-        sel_text = (f"chosen on validation speakers ({', '.join(ds.splits['val'])}) among "
-                    f"{', '.join(reg_results)}")
-        for name, model, spec, res, table in (
-                ("regressor", reg_model, best_spec, reg_results[best_label], real_reg),
-                ("regressor_lowlatency", ll_res.model, ll_spec, ll_res, real_ll)):
-            path = export.export_onnx(model, out / f"{name}.onnx", table.input_dim)
-            diffs = export.verify_export(model, path, table.inputs(
-                np.arange(0, len(table), max(1, len(table) // 512))[:512]), seed=seed)
-            export.write_card(path, export.regressor_card(
-                architecture=spec.describe(n_mfcc), past=spec.past, future=spec.future,
-                n_mfcc=n_mfcc, features=features, input_norm=mfcc_norm.to_json(),
-                output_norm=motion_norm.to_json(), training_data=text,
-                metrics={"val_nmse": round(res.best_val, 5), "best_epoch": res.best_epoch,
-                         "onnx_vs_torch_max_abs": diffs, "params": count_parameters(model)},
-                seed=seed, selection=sel_text))
-            summary.models[name] = {"path": str(path), "val_nmse": res.best_val,
-                                    "architecture": spec.describe(n_mfcc),
-                                    "onnx_vs_torch": diffs, "bytes": path.stat().st_size}
-        on = "the regressor's output" if "regressor" in ae_val_scores[chosen] else \
-            "the mean over noise kinds"
-        ae_sel = f"design chosen on validation MSE on {on} among {', '.join(ae_results)}"
-        exports = [("postfilter", ae_results[chosen], chosen_spec, PAPER_LAYOUT, out,
-                    ae_val),
-                   ("postfilter_lowlatency", ll_ae, ll_ae_spec, LOW_LATENCY_LAYOUT, out,
-                    ll_val)]
-        if "paper" in ae_results and chosen != "paper":  # else postfilter.onnx is that design
-            exports.append(("postfilter_paperdesign", ae_results["paper"], specs["paper"],
-                            PAPER_LAYOUT, cand_dir, ae_val))
-        for name, res, spec, layout, folder, table in exports:
-            path = export.export_onnx(res.model, folder / f"{name}.onnx", WINDOW * 3)
-            real = table.clean_windows(table.grid(10)[:512]).reshape(-1, WINDOW * 3)
-            diffs = export.verify_export(res.model, path, real, seed=seed)
-            export.write_card(path, export.postfilter_card(
-                architecture=spec.describe(), window=layout["window"], hop=layout["hop"],
-                keep_start=layout["keep_start"], keep_stop=layout["keep_stop"],
-                norm=motion_norm.to_json(), training_data=text,
-                metrics={"val_nmse": {k: round(v, 5) for k, v in res.history[
-                    res.best_epoch - 1].items() if k.startswith("val_")},
-                    "best_epoch": res.best_epoch, "onnx_vs_torch_max_abs": diffs,
-                    "params": count_parameters(res.model)},
-                seed=seed, selection=ae_sel))
-            summary.models[name] = {"path": str(path), "val_nmse": res.best_val,
-                                    "architecture": spec.describe(), "onnx_vs_torch": diffs,
-                                    "bytes": path.stat().st_size}
-        total = sum(summary.models[n]["bytes"] for n in SHIPPED)
-        tm.detail = f"4 shipped models, {total / 1e6:.1f} MB"
-    summary.total_seconds = round(time.perf_counter() - t_start, 1)
-    (data_dir / "training.json").write_text(json.dumps(summary.to_json(), indent=1) + "\n")
+    inp = _fit_inputs(ds, plan, progress)
+    regs = _train_regressors(inp, summary)
+    errors = _regressor_errors(inp, regs, summary)
+    pfs = _train_postfilters(inp, errors, summary)
+    _export_models(inp, regs, pfs, out, cand_dir, summary)
+    _write_summary(summary, data_dir, t_start)
     return summary
 
 

@@ -3,7 +3,7 @@
   carrying a head with a face. The robot only; scene.xml adds floor, lights and cameras.
 
   Frame: world z up, the head looks along +x, +y is the head's left.
-  Joint signs follow the motion convention of DESIGN.md (rotation vector rx pitch, ry yaw,
+  Joint signs follow the motion convention of docs/design.md (rotation vector rx pitch, ry yaw,
   rz roll in the head frame x = left, y = up, z = forward):
     pan  (axis +z): positive turns the face to its left   (= +ry)
     tilt (axis +y): positive nods the nose down            (= +rx)

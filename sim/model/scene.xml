@@ -2,7 +2,7 @@
 <mujoco model="headsync_scene">
   <include file="head.xml"/>
 
-  <!-- 2 ms step and implicitfast: DESIGN.md; 5 steps per 10 ms control tick -->
+  <!-- 2 ms step and implicitfast (docs/design.md, "The simulated head"); 5 steps per 10 ms control tick -->
   <option timestep="0.002" integrator="implicitfast"/>
 
   <statistic center="0 0 0.33" extent="0.35"/>

@@ -1,4 +1,4 @@
-"""Benchmark of the synthesised corpus: the issue's "at least 60 minutes across at least 10
+"""Benchmark of the synthesised corpus: the target "at least 60 minutes across at least 10
 speakers, generated in <= 10 minutes on this 2-core machine" (2 worker processes), and how
 much of the generated motion any speech -> motion regressor could learn.
 

@@ -18,7 +18,7 @@ from headsync.core.rates import SAMPLE_RATE_HZ
 REPEATS = 5
 STREAM_SECONDS = 10
 OFFLINE_SECONDS = 60
-# Share of the whole pipeline's 10 ms CPU per second of audio (issue 4) given to the MFCC.
+# Share of the whole pipeline's 10 ms CPU per second of audio given to the MFCC.
 STREAM_TARGET_MS = 3.0
 OFFLINE_TARGET_X = 300.0  # headsync predict >= 300x real time, so the MFCC must be far faster
 

@@ -1,5 +1,5 @@
 """Benchmarks of the models: post-filter cost per window, regressor cost per frame, and the
-total size of the four shipped files (targets from the models issue). Uses the shipped models
+total size of the four shipped files (targets: README, "Benchmarks"). Uses the shipped models
 when all four exist, else small test models of the same input/output shapes
 (tests/model_factory.py), and says which in every row."""
 

@@ -13,6 +13,7 @@ import pytest
 from headsync.controller.cli import main
 from headsync.core.errors import InputError
 from headsync.core.profile import load_profile
+from headsync.core.resources import package_dir
 from headsync.firmware_bridge.calibration import compute_calibration, render_profile, write_profile
 from headsync.firmware_bridge.tables import RAD_PER_TICK, Reg
 from headsync.firmware_bridge.virtual_bus import VirtualBus
@@ -134,17 +135,21 @@ def profile_copy(tmp_path):
     return path
 
 
-def test_calibrate_records_offsets_and_limits_and_keeps_a_backup(vbus, profile_copy,
-                                                                 monkeypatch, capsys) -> None:
-    neutral = {1: 0.10, 2: -0.05, 3: 0.02}
-    ends = {1: (-1.0, 1.2), 2: (-0.6, 0.5), 3: (-0.4, 0.45)}
-    original = profile_copy.read_text()
-    monkeypatch.setattr(sys, "stdin", MovingStdin(vbus, _stepwise(neutral, ends)))
-    rc = main(["calibrate", "--port", vbus.port_path, "--profile", str(profile_copy),
-               "--non-interactive", "--margin-deg", "2"])
-    assert rc == 0, capsys.readouterr().err
-    new = load_profile(profile_copy)
-    margin = math.radians(2)
+@pytest.fixture(autouse=True)
+def user_config(tmp_path, monkeypatch):
+    """``$XDG_CONFIG_HOME`` in the test's folder: calibrate never touches the real home."""
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "xdg"))
+    return tmp_path / "xdg" / "headsync"
+
+
+NEUTRAL = {1: 0.10, 2: -0.05, 3: 0.02}
+ENDS = {1: (-1.0, 1.2), 2: (-0.6, 0.5), 3: (-0.4, 0.45)}
+
+
+def _assert_calibrated(path, neutral=NEUTRAL, ends=ENDS, margin_deg: float = 2.0) -> None:
+    """The profile at ``path`` holds the offsets and limits of the recorded poses."""
+    new = load_profile(path)
+    margin = math.radians(margin_deg)
     for name, dxl_id in (("pan", 1), ("tilt", 2), ("roll", 3)):
         j = new.joint(name)
         assert j.zero_offset_rad == pytest.approx(neutral[dxl_id], abs=RAD_PER_TICK)
@@ -153,16 +158,123 @@ def test_calibrate_records_offsets_and_limits_and_keeps_a_backup(vbus, profile_c
         assert j.max_rad == pytest.approx(ends[dxl_id][1] - neutral[dxl_id] - margin,
                                           abs=2 * RAD_PER_TICK)
         assert j.neutral_rad == 0.0
-    backups = list(profile_copy.parent.glob("head.toml.*.bak"))
+
+
+def _calibrate(vbus, monkeypatch, profile, *extra: str) -> tuple[int, MovingStdin]:
+    """``headsync calibrate --non-interactive`` through the seven poses of NEUTRAL/ENDS."""
+    stdin = MovingStdin(vbus, _stepwise(NEUTRAL, ENDS))
+    monkeypatch.setattr(sys, "stdin", stdin)
+    rc = main(["calibrate", "--port", vbus.port_path, "--profile", str(profile),
+               "--non-interactive", *extra])
+    return rc, stdin
+
+
+def test_calibrate_records_offsets_and_limits_and_keeps_a_backup(vbus, profile_copy, user_config,
+                                                                 monkeypatch, capsys) -> None:
+    original = profile_copy.read_text()
+    dest = user_config / "robots" / "head.toml"
+    dest.parent.mkdir(parents=True)
+    dest.write_text(original)  # an earlier calibration, replaced and kept as the backup
+    rc, _ = _calibrate(vbus, monkeypatch, profile_copy, "--margin-deg", "2")
+    assert rc == 0, capsys.readouterr().err
+    _assert_calibrated(dest)
+    backups = list(dest.parent.glob("head.toml.*.bak"))
     assert len(backups) == 1 and backups[0].read_text() == original
     # Comments and untouched keys survive the rewrite.
-    text = profile_copy.read_text()
+    text = dest.read_text()
     assert "# yaw, about the vertical axis" in text and 'hardware_error_policy = "stop"' in text
+    assert profile_copy.read_text() == original  # the input is a template, left alone
     assert not vbus.servo(1).torque  # calibration leaves the head limp
 
 
+def test_calibrate_writes_to_the_user_config_folder_by_default(vbus, user_config, monkeypatch,
+                                                               capsys) -> None:
+    shipped = PROFILE_PATH.read_text()
+    rc, _ = _calibrate(vbus, monkeypatch, "config/robots/xl430_head.toml")
+    out = capsys.readouterr().out
+    assert rc == 0
+    dest = user_config / "robots" / "xl430_head.toml"
+    _assert_calibrated(dest)
+    assert PROFILE_PATH.read_text() == shipped  # the shipped profile is never modified
+    assert not list(dest.parent.glob("*.bak"))  # nothing was replaced
+    assert f"wrote {dest}\n" in out and f"--profile {dest}" in out
+
+
+def test_calibrate_out_names_the_file_written(vbus, profile_copy, user_config, tmp_path,
+                                             monkeypatch, capsys) -> None:
+    original = profile_copy.read_text()
+    dest = tmp_path / "mine" / "calibrated.toml"
+    rc, _ = _calibrate(vbus, monkeypatch, profile_copy, "--out", str(dest))
+    assert rc == 0, capsys.readouterr().err
+    _assert_calibrated(dest)
+    assert profile_copy.read_text() == original
+    assert not user_config.exists()
+    assert f"--profile {dest}" in capsys.readouterr().out
+
+
+def test_calibrate_recalibrates_a_profile_in_the_user_config_folder_in_place(
+        vbus, profile_copy, user_config, monkeypatch, capsys) -> None:
+    mine = user_config / "robots" / "head.toml"
+    mine.parent.mkdir(parents=True)
+    shutil.copy(profile_copy, mine)
+    rc, _ = _calibrate(vbus, monkeypatch, mine)
+    assert rc == 0, capsys.readouterr().err
+    _assert_calibrated(mine)
+    backups = list(mine.parent.glob("head.toml.*.bak"))
+    assert len(backups) == 1 and backups[0].read_text() == profile_copy.read_text()
+
+
+def test_calibrate_follows_a_symlinked_profile_and_keeps_the_link(
+        vbus, profile_copy, user_config, tmp_path, monkeypatch, capsys) -> None:
+    target = tmp_path / "dotfiles" / "head.toml"
+    target.parent.mkdir()
+    target.write_text("# an earlier version\n" + profile_copy.read_text())
+    before = target.read_text()
+    link = user_config / "robots" / "head.toml"
+    link.parent.mkdir(parents=True)
+    link.symlink_to(target)
+    rc, _ = _calibrate(vbus, monkeypatch, profile_copy)
+    assert rc == 0, capsys.readouterr().err
+    assert link.is_symlink() and link.resolve() == target.resolve()
+    _assert_calibrated(target)
+    backups = list(target.parent.glob("head.toml.*.bak"))  # beside the file it replaced
+    assert len(backups) == 1 and backups[0].read_text() == before
+    assert sorted(p.name for p in link.parent.iterdir()) == ["head.toml"]
+
+
+@pytest.mark.parametrize("how", ["out", "symlink"])
+def test_calibrate_refuses_to_write_into_the_installed_package(
+        vbus, profile_copy, user_config, tmp_path, monkeypatch, capsys, how) -> None:
+    inside = package_dir("config") / "robots" / "calibrated-by-a-test.toml"
+    if how == "out":
+        extra = ["--out", str(inside)]
+    else:  # a link in the user's folder that points into the package
+        link = user_config / "robots" / "head.toml"
+        link.parent.mkdir(parents=True)
+        link.symlink_to(inside)
+        extra = []
+    before = sorted(inside.parent.iterdir())
+    rc, stdin = _calibrate(vbus, monkeypatch, profile_copy, *extra)
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "installed headsync package" in err and len(err.strip().splitlines()) == 1
+    assert sorted(inside.parent.iterdir()) == before
+    assert len(stdin.poses) == 7  # refused before the person was asked to move the head
+
+
+def test_calibrate_refuses_an_out_that_is_the_input(vbus, profile_copy, monkeypatch,
+                                                   capsys) -> None:
+    original = profile_copy.read_text()
+    rc, stdin = _calibrate(vbus, monkeypatch, profile_copy, "--out", str(profile_copy))
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "input profile" in err and len(err.strip().splitlines()) == 1
+    assert profile_copy.read_text() == original
+    assert len(stdin.poses) == 7
+
+
 def test_calibrate_refuses_inverted_limits_and_leaves_the_profile_alone(
-        vbus, profile_copy, monkeypatch, capsys) -> None:
+        vbus, profile_copy, user_config, monkeypatch, capsys) -> None:
     neutral = {1: 0.0, 2: 0.0, 3: 0.0}
     ends = {1: (0.8, -0.8), 2: (-0.5, 0.5), 3: (-0.4, 0.4)}  # pan recorded the wrong way round
     original = profile_copy.read_text()
@@ -174,6 +286,7 @@ def test_calibrate_refuses_inverted_limits_and_leaves_the_profile_alone(
     assert "joints.pan" in err and "inverted" in err
     assert profile_copy.read_text() == original
     assert not list(profile_copy.parent.glob("*.bak"))
+    assert not (user_config / "robots").exists()  # nothing written where it would have gone
 
 
 def test_calibrate_refuses_too_narrow_limits(vbus, profile_copy, monkeypatch, capsys) -> None:

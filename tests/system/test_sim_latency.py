@@ -35,7 +35,7 @@ from tests.sim_helpers import (
 LEAD_SILENCE_S = 2.0
 THRESHOLD_RAD = np.radians(0.2)
 TOLERANCE_MS = 20.0
-# low-latency budget of DESIGN.md: MFCC 15 + regressor <= 50 + filter <= 60 + a few ms
+# low-latency budget (docs/design.md): MFCC 15 + regressor <= 50 + filter <= 60 + a few ms
 LOW_LATENCY_BUDGET_MS = 140.0
 
 

@@ -10,6 +10,7 @@ import pytest
 
 from headsync.controller.cli import main
 from headsync.core.rates import SAMPLE_RATE_HZ
+from tests.helpers import REPO_ROOT
 from tests.sim_helpers import (
     RECORDED_MOTION,
     config_toml,
@@ -127,6 +128,17 @@ def test_motion_csv_plays_on_its_own_without_models(tmp_path, capsys) -> None:
     assert streams["video"]["duration_s"] == pytest.approx(n_frames / 100, abs=0.041)
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["heads"][0]["label"] == "recorded"
+
+
+def test_a_real_voice_in_mp3_plays_with_its_sound_track(tmp_path) -> None:
+    # people's files as they are: a 5 s LibriSpeech reader, MP3 at 16 kHz
+    mp3 = REPO_ROOT / "sim" / "assets" / "speech" / "1320_00000.mp3"
+    assert main(["sim", str(mp3), "--out", str(tmp_path), *SMALL, "--fps", "25"]) == 0
+    streams = mp4_streams(tmp_path / "sim.mp4")
+    assert set(streams) == {"video", "audio"}
+    assert streams["audio"]["duration_s"] == pytest.approx(5.0, abs=0.1)
+    head = json.loads((tmp_path / "metrics.json").read_text())["heads"][0]
+    assert head["duration_s"] == pytest.approx(5.0, abs=0.05)
 
 
 def _no_models(tmp_path):

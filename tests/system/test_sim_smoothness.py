@@ -2,7 +2,7 @@
 
 The regressor's output for the shipped test speech drives the simulated XL430 head once
 through the autoencoder post-filter and once unfiltered; SPARC of the head's angular speed
-(mean over 5 s windows, DESIGN.md: compare filters on equal segments) must be better (less
+(mean over 5 s windows: SPARC compares filters only on equal segments) must be better (less
 negative) with the post-filter by at least SPARC_MARGIN (0.25 in paper mode, 0.15 in
 low-latency mode).
 """

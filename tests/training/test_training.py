@@ -31,7 +31,7 @@ from headsync.models.training.autoencoder import AESpec, DenoisingAE, torch_drop
 from headsync.models.training.regressor import FrameRegressor, RegSpec  # noqa: E402
 
 SHIPPED = ("regressor", "postfilter", "regressor_lowlatency", "postfilter_lowlatency")
-# DESIGN.md, "Fixed conventions": the fields of every model card
+# docs/design.md, "Conventions": the fields of every model card
 CARD_FIELDS = ("architecture", "input_layout", "output_layout", "input_norm", "output_norm",
                "training_data", "metrics", "seed", "version")
 
@@ -244,7 +244,7 @@ def test_export_check_fails_loudly_when_the_graph_differs_from_torch(tmp_path):
 
 
 def test_train_on_a_user_corpus_of_bvh_openface_and_csv_skips_the_bad_file(tmp_path, capsys):
-    from tests.test_loaders import make_user_corpus, write_wav
+    from tests.training.test_loaders import make_user_corpus, write_wav
 
     corpus = tmp_path / "mycorpus"
     make_user_corpus(corpus, seconds=5.0)

@@ -1,5 +1,5 @@
 """Audio sources without a sound device: WAV loading and bad files, pacing, TTS, conditioning,
-resampling. (The live microphone path is in tests/test_microphone.py.)"""
+resampling. (The live microphone path is in tests/system/test_mic.py.)"""
 
 from __future__ import annotations
 
@@ -88,7 +88,7 @@ def test_other_rate_and_channels_are_converted_and_logged(tmp_path, caplog):
     left, right = tone(1.0, rate, 440.0, 0.4), tone(1.0, rate, 440.0, 0.2)
     p = tmp_path / "stereo44k.wav"
     write_pcm24(p, rate, np.stack([left, right], axis=1))
-    with caplog.at_level(logging.INFO, logger="headsync.controller.audio.wav"):
+    with caplog.at_level(logging.INFO, logger="headsync.controller.audio"):
         audio, info = load_wav(p)
     assert (info.sample_rate, info.channels, info.format) == (44100, 2, "PCM24")
     assert len(audio) == SR  # 1 s stays 1 s

@@ -1,12 +1,16 @@
 """Config files: defaults load, user files merge, every kind of mistake names file and key."""
 
+import shutil
+from pathlib import Path
+
 import pytest
 
 from headsync.controller.cli import main
 from headsync.controller.config import load_config
+from headsync.controller.inference import model_paths
 from headsync.core.profile import load_profile
 from headsync.core.settings import ConfigError
-from tests.helpers import CONFIG_DIR
+from tests.helpers import CONFIG_DIR, REPO_ROOT
 
 
 def write(tmp_path, text, name="c.toml"):
@@ -78,3 +82,35 @@ def test_cli_config_check(tmp_path, capsys):
     assert "audio.block_ms" in err and "out of range" in err
     assert main(["config", "check", str(tmp_path / "missing.toml")]) == 2
     assert "file not found" in capsys.readouterr().err
+
+
+def test_profile_named_in_a_user_config_is_relative_to_that_config(tmp_path, monkeypatch,
+                                                                   capsys):
+    folder = tmp_path / "headsync"
+    (folder / "robots").mkdir(parents=True)
+    shutil.copy(CONFIG_DIR / "robots" / "xl430_head.toml", folder / "robots" / "head.toml")
+    cfg_path = write(folder, '[runtime]\nprofile = "robots/head.toml"\n')
+    monkeypatch.chdir(tmp_path)  # not the config's folder
+    cfg = load_config(cfg_path)
+    assert Path(cfg.runtime.profile) == folder / "robots" / "head.toml"
+    assert main(["config", "check", str(cfg_path)]) == 0
+    capsys.readouterr()
+    # a shipped name stays a shipped name; the command line stays relative to the cwd
+    shipped = write(folder, '[runtime]\nprofile = "config/robots/xl430_head.toml"\n', "s.toml")
+    assert load_config(shipped).runtime.profile == "config/robots/xl430_head.toml"
+    cli = load_config(cfg_path, {"runtime": {"profile": "other.toml"}})
+    assert cli.runtime.profile == "other.toml"
+
+
+def test_models_named_in_a_user_config_are_relative_to_that_config(tmp_path, monkeypatch):
+    folder = tmp_path / "mymodels"
+    folder.mkdir()
+    for name in ("regressor.onnx", "regressor.json", "postfilter.onnx", "postfilter.json"):
+        shutil.copy(REPO_ROOT / "models" / name, folder / name)
+    cfg_path = write(folder, '[models.paper]\nregressor = "regressor.onnx"\n'
+                             'postfilter = "postfilter.onnx"\n')
+    monkeypatch.chdir(tmp_path)  # not the config's folder
+    cfg = load_config(cfg_path)
+    assert model_paths(cfg) == (folder / "regressor.onnx", folder / "postfilter.onnx")
+    # the other mode keeps its shipped models
+    assert load_config(cfg_path).models.low_latency.regressor == "models/regressor_lowlatency.onnx"

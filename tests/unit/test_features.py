@@ -17,7 +17,7 @@ SR = 16000
 # Ours vs librosa on float64 input: the only difference is librosa's float32 mel filterbank.
 # Measured max |diff| 2.7e-5 on coefficients spanning about +-600 (c0 of silence is -632).
 LIBROSA_ATOL = 2e-4
-STREAM_ATOL = 1e-5  # COMMON.md contract
+STREAM_ATOL = 1e-5  # streaming == offline (docs/design.md, "Data flow")
 
 
 def speechlike(n: int, seed: int = 0) -> np.ndarray:

@@ -214,7 +214,7 @@ def test_shipped_models_match_the_default_config(mode):
         assert (pf.card.window_frames, pf.card.hop_frames) == (50, 25)
     else:
         assert reg.card.context_future <= 2
-        assert lookahead <= 6  # DESIGN.md: post-filter <= 60 ms in low-latency mode
+        assert lookahead <= 6  # low-latency post-filter goal <= 60 ms (docs/design.md)
     # The models run on one batch of real-shaped input and give finite rotations.
     out = RegressorStage(reg).offline(np.zeros((60, cfg.features.n_mfcc), np.float32) - 50.0)
     assert out.shape == (60, 3) and np.all(np.isfinite(out))

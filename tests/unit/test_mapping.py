@@ -80,6 +80,22 @@ def test_joint_angles_rebuild_the_head_rotation_through_the_serial_chain():
     np.testing.assert_allclose(joints_to_rotvec(rotvec_to_joints(rotvecs)), rotvecs, atol=1e-12)
 
 
+def test_numpy_decomposition_matches_scipys_yxz_euler_angles():
+    # rotvec_to_joints avoids importing scipy.spatial (start-up time); it must agree with
+    # Rotation.as_euler("YXZ") over the whole range, small angles and gimbal lock included.
+    rng = np.random.default_rng(1)
+    axes = rng.normal(size=(3000, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    rotvecs = axes * rng.uniform(0.0, 3.1, (3000, 1))
+    rotvecs[:1000] *= 1e-4
+    np.testing.assert_allclose(rotvec_to_joints(rotvecs),
+                               Rotation.from_rotvec(rotvecs).as_euler("YXZ"), atol=1e-12)
+    locked = Rotation.from_euler("YXZ", [[0.3, np.pi / 2, 0.0], [-0.4, -np.pi / 2, 0.0]])
+    np.testing.assert_allclose(rotvec_to_joints(locked.as_rotvec()),
+                               [[0.3, np.pi / 2, 0.0], [-0.4, -np.pi / 2, 0.0]], atol=1e-9)
+    assert not np.signbit(rotvec_to_joints(np.zeros((1, 3)))).any()
+
+
 def test_combined_rotation_is_not_read_as_independent_axes():
     # Turn 0.8 rad, then nod 0.5 rad about the turned head's lateral axis: the rotation vector
     # mixes axes, but the chain needs exactly pan 0.8 and tilt 0.5.

@@ -271,7 +271,7 @@ def test_a_false_header_claiming_a_long_length_does_not_stall_the_stream() -> No
 
 # --- control tables ------------------------------------------------------------------------
 
-DESIGN_ADDRESSES = {  # the design notes, "Dynamixel facts": same on the three models
+DESIGN_ADDRESSES = {  # docs/design.md, "Hardware facts": same on the three models
     "id": 7, "baud_rate": 8, "return_delay_time": 9, "drive_mode": 10, "operating_mode": 11,
     "homing_offset": 20, "velocity_limit": 44, "max_position_limit": 48,
     "min_position_limit": 52, "shutdown": 63, "torque_enable": 64, "led": 65,
