@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from headsync.core.errors import RuntimeFailure
+from headsync.firmware_bridge.port_lock import PortInUse, lock_port
 from headsync.firmware_bridge.protocol import (
     ALERT_BIT,
     BROADCAST_ID,
@@ -55,10 +56,12 @@ log = logging.getLogger(__name__)
 # Status error byte (Protocol 2.0 status packet): bit 7 is the hardware alert (ALERT_BIT),
 # bits 0-6 the error number (docs/design.md, "Hardware facts"). The alert is not a failure of
 # the instruction.
-ERROR_NAMES = {ErrorCode.RESULT_FAIL: "result fail", ErrorCode.INSTRUCTION: "instruction error",
-               ErrorCode.CRC: "CRC error", ErrorCode.DATA_RANGE: "data range error",
-               ErrorCode.DATA_LENGTH: "data length error",
-               ErrorCode.DATA_LIMIT: "data limit error", ErrorCode.ACCESS: "access error"}
+# Keyed by int: the error number comes off the wire and may be one no ErrorCode names.
+ERROR_NAMES: dict[int, str] = {
+    ErrorCode.RESULT_FAIL: "result fail", ErrorCode.INSTRUCTION: "instruction error",
+    ErrorCode.CRC: "CRC error", ErrorCode.DATA_RANGE: "data range error",
+    ErrorCode.DATA_LENGTH: "data length error",
+    ErrorCode.DATA_LIMIT: "data limit error", ErrorCode.ACCESS: "access error"}
 SYSFS_USB_SERIAL = Path("/sys/bus/usb-serial/devices")
 # What a vanished port raises: pyserial's SerialException is an OSError, but its input flush
 # (the SDK's clearPort) lets termios.error through, which is not.
@@ -76,35 +79,77 @@ class PortHandlerLike(Protocol):
     is_using: bool
     ser: Any
 
-    def openPort(self) -> bool: ...  # noqa: N802 - SDK names
-    def closePort(self) -> None: ...  # noqa: N802
-    def setBaudRate(self, baudrate: int) -> bool: ...  # noqa: N802
-    def getBaudRate(self) -> int: ...  # noqa: N802
-    def getBytesAvailable(self) -> int: ...  # noqa: N802
-    def setPacketTimeoutMillis(self, msec: float) -> None: ...  # noqa: N802
+    def openPort(self) -> bool:  # noqa: N802 - SDK names
+        """Open the serial port; True on success."""
+        ...
+
+    def closePort(self) -> None:  # noqa: N802
+        """Close the serial port."""
+        ...
+
+    def setBaudRate(self, baudrate: int) -> bool:  # noqa: N802
+        """Set the UART bit rate; True when the adapter accepts it."""
+        ...
+
+    def getBaudRate(self) -> int:  # noqa: N802
+        """The bit rate the port is set to."""
+        ...
+
+    def getBytesAvailable(self) -> int:  # noqa: N802
+        """Bytes waiting in the receive buffer."""
+        ...
+
+    def setPacketTimeoutMillis(self, msec: float) -> None:  # noqa: N802
+        """Start a reply timeout of ``msec`` ms for the next status packet."""
+        ...
 
 
 class PacketHandlerLike(Protocol):
     """The parts of ``dynamixel_sdk.Protocol2PacketHandler`` used here."""
 
-    def txPacket(self, port: PortHandlerLike, txpacket: list[int]) -> int: ...  # noqa: N802
+    def txPacket(self, port: PortHandlerLike, txpacket: list[int]) -> int:  # noqa: N802
+        """Send ``txpacket`` (the SDK fills in length and CRC); returns a COMM_* result."""
+        ...
+
     def rxPacket(self, port: PortHandlerLike,  # noqa: N802
-                 fast_option: bool) -> tuple[list[int], int]: ...
-    def broadcastPing(self, port: PortHandlerLike) -> tuple[dict, int]: ...  # noqa: N802
+                 fast_option: bool) -> tuple[list[int], int]:
+        """Read one status packet; returns its bytes and a COMM_* result."""
+        ...
+
+    def broadcastPing(self, port: PortHandlerLike) -> tuple[dict, int]:  # noqa: N802
+        """Ping every ID; returns the answers by ID and a COMM_* result."""
+        ...
+
     def writeTxOnly(self, port: PortHandlerLike, dxl_id: int, address: int,  # noqa: N802
-                    length: int, data: list[int]) -> int: ...
+                    length: int, data: list[int]) -> int:
+        """Send a WRITE of ``data`` at ``address`` without waiting for the status."""
+        ...
+
     def syncReadTx(self, port: PortHandlerLike, start_address: int,  # noqa: N802
                    data_length: int, param: list[int], param_length: int,
-                   fast_option: bool) -> int: ...
-    def getTxRxResult(self, result: int) -> str: ...  # noqa: N802
+                   fast_option: bool) -> int:
+        """Send a SYNC READ of ``data_length`` bytes at ``start_address`` for ``param`` IDs."""
+        ...
+
+    def getTxRxResult(self, result: int) -> str:  # noqa: N802
+        """Readable text of a COMM_* result code."""
+        ...
 
 
 class GroupSyncWriteLike(Protocol):
     """The parts of ``dynamixel_sdk.GroupSyncWrite`` used here."""
 
-    def addParam(self, dxl_id: int, data: list[int]) -> bool: ...  # noqa: N802
-    def changeParam(self, dxl_id: int, data: list[int]) -> bool: ...  # noqa: N802
-    def txPacket(self) -> int: ...  # noqa: N802
+    def addParam(self, dxl_id: int, data: list[int]) -> bool:  # noqa: N802
+        """Add the data for ``dxl_id``; False if that ID is already in."""
+        ...
+
+    def changeParam(self, dxl_id: int, data: list[int]) -> bool:  # noqa: N802
+        """Replace the data for ``dxl_id``; False if that ID is not in."""
+        ...
+
+    def txPacket(self) -> int:  # noqa: N802
+        """Send the sync write with the current data; returns a COMM_* result."""
+        ...
 
 
 class BusError(RuntimeFailure):
@@ -151,6 +196,7 @@ class HostBusStats:
 
     @property
     def missing(self) -> int:
+        """Status packets that never arrived intact (timeouts plus corrupt)."""
         return self.timeouts + self.corrupt
 
 
@@ -195,7 +241,9 @@ class DynamixelBus:
                  sysfs: Path = SYSFS_USB_SERIAL, reply_margin_ms: float = REPLY_MARGIN_MS
                  ) -> None:
         if sdk is None:
-            import dynamixel_sdk as sdk
+            import dynamixel_sdk
+
+            sdk = dynamixel_sdk
         self._sdk = sdk
         self.port_path = port_path
         self.baud = baud
@@ -213,10 +261,11 @@ class DynamixelBus:
     # --- port -----------------------------------------------------------------------------
 
     def open(self) -> None:
-        """Open the port at ``baud`` and check the adapter's latency timer.
+        """Open the port at ``baud``, take it exclusively and check the adapter's latency timer.
 
         Raises:
-            CommunicationError: The port cannot be opened or the baud rate set.
+            CommunicationError: The port cannot be opened or the baud rate set, or another
+                controller holds it (the message names its PID).
         """
         if not os.path.exists(self.port_path):
             raise CommunicationError(
@@ -229,6 +278,14 @@ class DynamixelBus:
             raise CommunicationError(f"cannot open {self.port_path}: {exc}") from exc
         if not ok:
             raise CommunicationError(f"cannot set {self.port_path} to {self.baud} baud")
+        serial_port = getattr(port, "ser", None)
+        if serial_port is not None:
+            try:
+                lock_port(serial_port.fileno(), self.port_path)
+            except PortInUse as exc:
+                with contextlib.suppress(*PORT_ERRORS):
+                    port.closePort()
+                raise CommunicationError(str(exc)) from None
         self._port = port
         latency = latency_timer_ms(self.port_path, self.sysfs)
         if latency is not None:
@@ -246,10 +303,16 @@ class DynamixelBus:
 
     @property
     def is_open(self) -> bool:
+        """Whether the port is open."""
         return self._port is not None and self._port.is_open
 
     @property
     def port(self) -> PortHandlerLike:
+        """The open SDK port handler.
+
+        Raises:
+            CommunicationError: the port is not open.
+        """
         if self._port is None:
             raise CommunicationError(f"{self.port_path} is not open")
         return self._port

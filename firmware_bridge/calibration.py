@@ -49,6 +49,7 @@ class JointCalibration:
     neutral_rad: float = 0.0
 
     def as_dict(self) -> dict[str, float]:
+        """The calibrated keys and their values, as written to the profile."""
         return {k: getattr(self, k) for k in CALIBRATED_KEYS}
 
 
@@ -131,7 +132,7 @@ def render_profile(text: str, values: dict[str, JointCalibration]) -> str:
         if _ANY_SECTION.match(line):
             section = None
         k = _KEY.match(line.rstrip("\r\n")) if section in values else None
-        if k and k.group("key") in CALIBRATED_KEYS:
+        if k and section is not None and k.group("key") in CALIBRATED_KEYS:
             key = k.group("key")
             seen[section].add(key)
             value = getattr(values[section], key)
@@ -142,7 +143,7 @@ def render_profile(text: str, values: dict[str, JointCalibration]) -> str:
         out.append(line)
     missing_tables = [n for n in values if n not in header_at]
     # Insert missing keys right after their table header (from the end, indices stay valid).
-    for name in sorted(header_at, key=header_at.get, reverse=True):
+    for name in sorted(header_at, key=header_at.__getitem__, reverse=True):
         if name not in values:
             continue
         extra = [f"{key} = {getattr(values[name], key)!r}\n" for key in CALIBRATED_KEYS

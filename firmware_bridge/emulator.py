@@ -135,36 +135,45 @@ class VirtualServo:
 
     @property
     def id(self) -> int:
+        """The servo's bus ID (ID register)."""
         return self.mem[self.table[Reg.ID].address]
 
     @property
     def baud(self) -> int:
+        """Bit rate selected by the Baud Rate register (57600 for an unknown code)."""
         return self.info.baud_rates.get(self.get(Reg.BAUD_RATE), 57600)
 
     @property
     def torque(self) -> bool:
+        """Whether Torque Enable is on."""
         return self.get(Reg.TORQUE_ENABLE) == 1
 
     @property
     def hardware_error(self) -> int:
+        """The Hardware Error Status bits."""
         return self.get(Reg.HARDWARE_ERROR_STATUS)
 
     @property
     def watchdog_tripped(self) -> bool:
+        """Whether the bus watchdog has expired (Bus Watchdog reads -1)."""
         return self.get(Reg.BUS_WATCHDOG) == -1
 
     def has(self, name: str) -> bool:
+        """Whether this model's control table has register ``name``."""
         return name in self.table
 
     def get(self, name: str) -> int:
+        """Decoded value of register ``name``."""
         r = self.table[name]
         return r.decode(self.mem[r.address:r.address + r.size])
 
     def set(self, name: str, value: int) -> None:
+        """Encode ``value`` into register ``name`` (no access or range checks)."""
         r = self.table[name]
         self.mem[r.address:r.address + r.size] = r.encode(value)
 
     def return_delay_s(self) -> float:
+        """Return Delay Time in seconds (the register counts 2 microsecond units)."""
         return self.get(Reg.RETURN_DELAY_TIME) * 2e-6
 
     def _factory(self, keep_id: bool, keep_baud: bool) -> None:
@@ -194,14 +203,21 @@ class VirtualServo:
         return -1 if self.get(Reg.DRIVE_MODE) & 0x01 else 1
 
     def ticks_to_shaft(self, ticks: int) -> float:
+        """Shaft angle (rad) of position ``ticks``, undoing drive mode and homing offset."""
         return self._sign() * (ticks - self.get(Reg.HOMING_OFFSET) - CENTRE_TICK) * RAD_PER_TICK
 
     def shaft_to_ticks(self, rad: float) -> int:
+        """Position ticks of shaft angle ``rad``, applying drive mode and homing offset."""
         return round(self._sign() * rad / RAD_PER_TICK) + CENTRE_TICK + self.get(Reg.HOMING_OFFSET)
 
     # Checks --------------------------------------------------------------------------------
 
     def check_read(self, address: int, length: int) -> None:
+        """Validate a read of ``length`` bytes at ``address``.
+
+        Raises:
+            WriteRefused: with the error code the servo would answer.
+        """
         if length <= 0:
             raise WriteRefused(ErrorCode.DATA_LENGTH, f"read of {length} bytes")
         if address < 0 or address + length > self.size:
@@ -249,6 +265,8 @@ class VirtualServo:
             raise WriteRefused(ErrorCode.RESULT_FAIL,
                                f"torque refused: hardware error "
                                f"{HardwareError.describe(self.hardware_error)} (reboot)")
+        lo: int | None
+        hi: int | None
         if r.name == Reg.GOAL_POSITION and self.get(Reg.OPERATING_MODE) != 3:
             lo, hi = -EXTENDED_POSITION_RANGE, EXTENDED_POSITION_RANGE
         else:
@@ -291,6 +309,7 @@ class VirtualServo:
         self.set(Reg.PRESENT_TEMPERATURE, round(self.temperature_c))
 
     def read_bytes(self, address: int, length: int) -> bytes:
+        """``length`` bytes of the control table from ``address``, indirect data resolved."""
         data = bytearray(self.mem[address:address + length])
         # Indirect Data k reads the byte at Indirect Address k.
         for i in range(length):
@@ -352,6 +371,11 @@ class Emulator:
     # Lookup --------------------------------------------------------------------------------
 
     def servo(self, dxl_id: int) -> VirtualServo:
+        """The emulated servo with bus ID ``dxl_id``.
+
+        Raises:
+            KeyError: no emulated servo has that ID.
+        """
         for s in self.servos:
             if s.id == dxl_id:
                 return s
@@ -369,6 +393,7 @@ class Emulator:
             self._timers(s, now)
 
     def refresh(self, now: float) -> None:
+        """Copy the physics state into every servo's present-value registers."""
         for s in self.servos:
             s.refresh(self.physics, now)
 

@@ -88,6 +88,8 @@ class GoalWriter:
         Raises:
             RuntimeFailure: The sync write failed (counted in ``stats.bus_errors``).
         """
+        if self.sync_write is None:
+            raise RuntimeError("GoalWriter.send before open(): no sync write prepared")
         ticks = [j.ticks(q) for j, q in zip(self.joints, sent, strict=True)]
         try:
             self.sync_write.send(ticks)

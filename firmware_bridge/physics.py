@@ -50,16 +50,26 @@ if TYPE_CHECKING:
 class ServoPhysics(Protocol):
     """Motion of the servos of one bus; see the module docstring for units and frames."""
 
-    def set_torque(self, index: int, on: bool) -> None: ...
+    def set_torque(self, index: int, on: bool) -> None:
+        """Torque Enable of servo ``index``; off leaves the shaft limp."""
+        ...
 
-    def set_goal(self, index: int, rad: float) -> None: ...
+    def set_goal(self, index: int, rad: float) -> None:
+        """Set the goal shaft angle (rad) of servo ``index``."""
+        ...
 
     def set_profile(self, index: int, velocity_rad_s: float,
-                    acceleration_rad_s2: float) -> None: ...
+                    acceleration_rad_s2: float) -> None:
+        """Set Profile Velocity/Acceleration of servo ``index`` (SI; 0 = unlimited)."""
+        ...
 
-    def step(self, dt: float) -> None: ...
+    def step(self, dt: float) -> None:
+        """Advance every servo by ``dt`` seconds of wall time."""
+        ...
 
-    def state(self, index: int) -> tuple[float, float, float]: ...
+    def state(self, index: int) -> tuple[float, float, float]:
+        """Present shaft angle (rad), velocity (rad/s) and load (fraction of stall torque)."""
+        ...
 
 
 def joint_servo_models(profile: RobotProfile) -> list[str]:
@@ -117,6 +127,7 @@ class SimpleServoPhysics:
         self._carry = 0.0
 
     def set_torque(self, index: int, on: bool) -> None:
+        """Switch the torque of servo ``index``; switching it on holds the present angle."""
         if on and not self._torque[index]:
             # The servo holds where it is when torque comes on (the firmware copies Present
             # Position into Goal Position); the emulator follows with set_goal.
@@ -124,13 +135,16 @@ class SimpleServoPhysics:
         self._torque[index] = bool(on)
 
     def set_goal(self, index: int, rad: float) -> None:
+        """Set the goal shaft angle (rad) of servo ``index``."""
         self._goal[index] = float(rad)
 
     def set_profile(self, index: int, velocity_rad_s: float, acceleration_rad_s2: float) -> None:
+        """Set the profile velocity and acceleration limits of servo ``index`` (0 = none)."""
         self._prof_v[index] = max(0.0, float(velocity_rad_s))
         self._prof_a[index] = max(0.0, float(acceleration_rad_s2))
 
     def step(self, dt: float) -> None:
+        """Advance every servo by ``dt`` seconds in fixed sub-steps, carrying the rest."""
         if dt <= 0:
             return
         self._carry += dt
@@ -188,6 +202,7 @@ class SimpleServoPhysics:
             self._goal[index] = float(rad)
 
     def state(self, index: int) -> tuple[float, float, float]:
+        """Present shaft angle (rad), velocity (rad/s) and load (-1..1, zero when limp)."""
         load = 0.0
         if self._torque[index]:
             load = max(-1.0, min(1.0, self._acc[index] / self._amax[index]))

@@ -26,6 +26,7 @@ MAX_LENGTH = 1024
 
 
 class Instruction(IntEnum):
+    """Protocol 2.0 instruction codes (the INST byte)."""
     PING = 0x01
     READ = 0x02
     WRITE = 0x03
@@ -141,6 +142,7 @@ class Packet:
 
     @property
     def is_status(self) -> bool:
+        """Whether this is a status packet (INST 0x55)."""
         return self.instruction == Instruction.STATUS
 
     @property
@@ -154,6 +156,7 @@ class Packet:
         return self.params[1:] if self.is_status else self.params
 
     def to_bytes(self) -> bytes:
+        """Encode the packet for the wire (header, byte stuffing, CRC)."""
         return build_packet(self.id, self.instruction, self.params)
 
 
@@ -190,43 +193,57 @@ def wire_time_s(n_bytes: int, baud: int) -> float:
 
 
 def u16(v: int) -> bytes:
+    """``v`` as two little-endian bytes."""
     return bytes([v & 0xFF, (v >> 8) & 0xFF])
 
 
 def ping(dxl_id: int) -> bytes:
+    """A PING packet for ``dxl_id``."""
     return build_packet(dxl_id, Instruction.PING)
 
 
 def read(dxl_id: int, address: int, length: int) -> bytes:
+    """A READ packet: ``length`` bytes at ``address`` of servo ``dxl_id``."""
     return build_packet(dxl_id, Instruction.READ, u16(address) + u16(length))
 
 
 def write(dxl_id: int, address: int, data: bytes) -> bytes:
+    """A WRITE packet: ``data`` at ``address`` of servo ``dxl_id``."""
     return build_packet(dxl_id, Instruction.WRITE, u16(address) + bytes(data))
 
 
 def reg_write(dxl_id: int, address: int, data: bytes) -> bytes:
+    """A REG WRITE packet: ``data`` at ``address``, applied on the next ACTION."""
     return build_packet(dxl_id, Instruction.REG_WRITE, u16(address) + bytes(data))
 
 
 def action(dxl_id: int = BROADCAST_ID) -> bytes:
+    """An ACTION packet: apply the registered writes (broadcast by default)."""
     return build_packet(dxl_id, Instruction.ACTION)
 
 
 def reboot(dxl_id: int) -> bytes:
+    """A REBOOT packet for ``dxl_id``."""
     return build_packet(dxl_id, Instruction.REBOOT)
 
 
 def factory_reset(dxl_id: int, option: int = 0xFF) -> bytes:
+    """A FACTORY RESET packet (``option`` 0xFF all, 0x01 all but ID, 0x02 all but ID and baud)."""
     return build_packet(dxl_id, Instruction.FACTORY_RESET, bytes([option]))
 
 
 def sync_read(address: int, length: int, ids: Iterable[int]) -> bytes:
+    """A SYNC READ packet: ``length`` bytes at ``address`` from every servo in ``ids``."""
     return build_packet(BROADCAST_ID, Instruction.SYNC_READ,
                         u16(address) + u16(length) + bytes(ids))
 
 
 def sync_write(address: int, length: int, items: dict[int, bytes]) -> bytes:
+    """A SYNC WRITE packet: each servo's ``length`` bytes of ``items`` at ``address``.
+
+    Raises:
+        ValueError: an item's data is not ``length`` bytes long.
+    """
     params = bytearray(u16(address) + u16(length))
     for dxl_id, data in items.items():
         if len(data) != length:
@@ -275,6 +292,7 @@ def decode(raw: bytes | bytearray) -> Packet:
 
 @dataclass
 class ParserStats:
+    """Counters of a :class:`StreamParser`: packets decoded, CRC errors, bytes skipped."""
     packets: int = 0
     crc_errors: int = 0
     garbage_bytes: int = 0

@@ -163,10 +163,12 @@ class Register:
 
     @property
     def writable(self) -> bool:
+        """Whether the register can be written (access RW)."""
         return self.access == "RW"
 
     @property
     def eeprom(self) -> bool:
+        """Whether the register is in the EEPROM area (written only with torque off)."""
         return self.area == "EEPROM"
 
     def bounds(self, lookup: Callable[[str], int]) -> tuple[int | None, int | None]:
@@ -208,6 +210,7 @@ class ModelInfo:
 
     @property
     def no_load_speed_rad_s(self) -> float:
+        """No-load speed in rad/s."""
         return self.no_load_speed_rpm * 2.0 * math.pi / 60.0
 
 

@@ -97,6 +97,7 @@ class EmulatedBusStats:
 
 @dataclass
 class Faults:
+    """Injected link faults: drop and corrupt shares, extra delay, silent and deaf periods."""
     drop_rate: float = 0.0
     corrupt_rate: float = 0.0
     extra_delay_s: float = 0.0

@@ -10,7 +10,7 @@ the backend it uses.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, TypeVar
 
 from headsync.core.errors import InputError
 
@@ -20,6 +20,7 @@ if TYPE_CHECKING:
     from headsync.core.profile import RobotProfile
     from headsync.firmware_bridge.physics import ServoPhysics
 
+T = TypeVar("T")
 DriverFactory = Callable[["RobotProfile", "PipelineConfig", "str | None"], "HeadDriver"]
 
 
@@ -55,12 +56,7 @@ def make_driver(backend: str, profile: RobotProfile, config: PipelineConfig,
     Raises:
         InputError: ``backend`` names no driver.
     """
-    try:
-        factory = HEAD_DRIVERS[backend]
-    except KeyError:
-        raise InputError(f"unknown backend {backend!r}; choose one of "
-                         f"{', '.join(HEAD_DRIVERS)}") from None
-    return factory(profile, config, port)
+    return _chosen(HEAD_DRIVERS, backend, "backend")(profile, config, port)
 
 
 def _simple_physics(profile: RobotProfile) -> ServoPhysics:
@@ -87,9 +83,13 @@ def make_physics(name: str, profile: RobotProfile) -> ServoPhysics:
     Raises:
         InputError: ``name`` names no physics.
     """
+    return _chosen(SERVO_PHYSICS, name, "physics")(profile)
+
+
+def _chosen(registry: dict[str, T], name: str, what: str) -> T:
+    """``registry[name]``, or an InputError naming ``what`` and the choices."""
     try:
-        factory = SERVO_PHYSICS[name]
+        return registry[name]
     except KeyError:
-        raise InputError(f"unknown physics {name!r}; choose one of "
-                         f"{', '.join(SERVO_PHYSICS)}") from None
-    return factory(profile)
+        raise InputError(f"unknown {what} {name!r}; choose one of "
+                         f"{', '.join(registry)}") from None

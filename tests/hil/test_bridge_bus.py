@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import logging
 import os
+import subprocess
+import sys
 import threading
 
 import numpy as np
@@ -134,3 +136,34 @@ def test_shutdown_on_a_healthy_bus_succeeds_every_time(caplog) -> None:
             assert [vbus.register(i, Reg.BUS_WATCHDOG) for i in IDS] == [0, 0, 0]
     errors = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
     assert errors == []
+
+
+# --- one controller per bus -------------------------------------------------------------------
+
+
+def test_a_second_controller_on_the_same_port_is_refused_and_named(vbus, dbus) -> None:
+    second = DynamixelBus(vbus.port_path, PROFILE.baud_rate)
+    with pytest.raises(CommunicationError) as err:
+        second.open()
+    message = str(err.value)
+    assert vbus.port_path in message and f"process {os.getpid()}" in message
+    assert not second.is_open
+    # the first controller still owns a working bus
+    assert dbus.read(1, POSITION) == 2048 + SPURIOUS
+    dbus.close()
+    second.open()  # released with the first one: the next controller gets it
+    try:
+        assert second.read(1, POSITION) == 2048 + SPURIOUS
+    finally:
+        second.close()
+
+
+def test_another_headsync_process_is_refused_while_a_controller_holds_the_bus(vbus,
+                                                                              dbus) -> None:
+    proc = subprocess.run([sys.executable, "-m", "headsync.controller.cli", "servo", "--port",
+                           vbus.port_path, "--id", "1", "info"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1, proc.stderr
+    assert "Traceback" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and vbus.port_path in lines[0] and str(os.getpid()) in lines[0]
