@@ -17,11 +17,9 @@ becomes the zero offset (``zero = direction * reported``).
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
 import re
-import secrets
 import shutil
 import time
 import tomllib
@@ -29,6 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from headsync.core.errors import InputError
+from headsync.core.files import write_text_atomically
 from headsync.core.joints import JOINT_ORDER
 from headsync.core.profile import RobotProfile
 from headsync.core.resources import SHIPPED_PACKAGES, package_dir, user_config_dir
@@ -230,7 +229,7 @@ def write_profile(path: str | Path, values: dict[str, JointCalibration],
         raise InputError(f"{path}: calibrated profile would not parse: {exc}") from None
     target.parent.mkdir(parents=True, exist_ok=True)
     backup = _backup(target) if target.exists() else None
-    _replace_atomically(target, new_text)
+    write_text_atomically(target, new_text)
     load_toml(target)  # a last sanity check that what is on disk reads back
     return backup
 
@@ -245,29 +244,3 @@ def _backup(target: Path) -> Path:
         n += 1
     shutil.copy2(target, backup)
     return backup
-
-
-def _replace_atomically(target: Path, text: str) -> None:
-    """Write ``text`` to a temporary file beside ``target`` and rename it over ``target``."""
-    tmp = target.with_name(f".{target.name}.{secrets.token_hex(4)}.tmp")
-    # 0o666 minus the umask, as an ordinary new file gets (mkstemp would make it 0600)
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        if target.exists():
-            shutil.copymode(target, tmp)
-        os.replace(tmp, target)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-    # the rename itself is durable only once the folder is flushed; not every filesystem can
-    with contextlib.suppress(OSError):
-        dir_fd = os.open(target.parent, os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
