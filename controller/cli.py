@@ -42,6 +42,12 @@ class OneLineErrorParser(argparse.ArgumentParser):
         """Print ``PROG: error: MESSAGE (see PROG --help)`` and exit 2."""
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
+    def _get_values(self, action: argparse.Action, arg_strings: list[str]) -> object:
+        """Refuse ``--flag=--``: Python 3.11's argparse drops the '--' and passes [] on."""
+        if action.option_strings and action.nargs is None and arg_strings == ["--"]:
+            self.error(f"argument {'/'.join(action.option_strings)}: expected a value, got '--'")
+        return super()._get_values(action, arg_strings)
+
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``headsync`` argument parser, with every command module's subcommands."""
@@ -67,7 +73,10 @@ def main(argv: list[str] | None = None) -> int:
         Exit status: 0 on success, 2 for bad input, 1 for a runtime failure, 130 on Ctrl-C.
     """
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help (0) or a bad flag (2, its one line already printed)
+        return exc.code if isinstance(exc.code, int) else 2
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     try:

@@ -182,12 +182,49 @@ def _anchor_paths(table: dict, source: Path) -> None:
             holder[key] = str(resolve_path(written, source))
 
 
-def load_config(path: str | Path | None = None, overrides: dict | None = None) -> PipelineConfig:
+def _leaves(table: dict, prefix: str = "") -> list[tuple[str, object]]:
+    """The (dotted key, value) pairs of a nested table's non-table values."""
+    out: list[tuple[str, object]] = []
+    for k, v in table.items():
+        key = f"{prefix}.{k}" if prefix else str(k)
+        out += _leaves(v, key) if isinstance(v, dict) else [(key, v)]
+    return out
+
+
+def _override_error(exc: ConfigError, overrides: dict, flags: dict[str, str] | None
+                    ) -> ConfigError:
+    """``exc`` (raised only once ``overrides`` were merged) blamed on the flags that set them.
+
+    The flags are those whose key the message names (a range or a cross-key rule); if it
+    names none, every override given.
+    """
+    message = str(exc)
+    leaves = _leaves(overrides)
+    named = [(k, v) for k, v in leaves if k in message] or leaves
+    flags = flags or {}
+    culprits = ", ".join(f"{flags[k]} {v}" if k in flags else f"override {k} = {v!r}"
+                         for k, v in named)
+    # from_dict prefixed the message with its source; the source is the command line here
+    detail = message.removeprefix("<command line>: ").removeprefix("config: ")
+    return ConfigError(f"{culprits}: {detail}")
+
+
+def load_config(path: str | Path | None = None, overrides: dict | None = None,
+                flags: dict[str, str] | None = None) -> PipelineConfig:
     """Load the defaults, merge ``path`` and ``overrides`` onto them and validate.
 
     A relative ``runtime.profile`` or model path in ``path`` names a file beside ``path``
     (unless it names a shipped file), so a user's config, calibrated profile and trained
     models can live together, e.g. in :func:`headsync.core.resources.user_config_dir`.
+
+    Args:
+        path: a user config TOML, or None for the shipped defaults only.
+        overrides: values from the command line, a nested table like the file's.
+        flags: dotted key (``filter.mva.window``) -> the flag that set it (``--window``), so
+            an override that breaks a rule is reported as that flag, not as the file.
+
+    Raises:
+        ConfigError: naming the file and key, or the flag, that is wrong.
     """
     defaults = default_config_path()
     table = load_toml(defaults)
@@ -197,9 +234,14 @@ def load_config(path: str | Path | None = None, overrides: dict | None = None) -
         _anchor_paths(user, Path(path))
         table = merge(table, user)
         source = str(path)
-    if overrides:
-        table = merge(table, overrides)
-    return from_dict(PipelineConfig, table, source)
+    if not overrides:
+        return from_dict(PipelineConfig, table, source)
+    try:
+        return from_dict(PipelineConfig, merge(table, overrides), "<command line>")
+    except ConfigError as exc:
+        # the file alone valid: the command line broke it; else the file is at fault
+        from_dict(PipelineConfig, table, source)
+        raise _override_error(exc, overrides, flags) from None
 
 
 __all__ = ["ConfigError", "PipelineConfig", "load_config"]

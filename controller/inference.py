@@ -134,7 +134,7 @@ def load_card(path: str | Path, kind: str | None = None) -> ModelCard:
     """
     path = Path(path)
     try:
-        card = json.loads(path.read_text())
+        card = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise InputError(f"{path}: model card not found (every .onnx model needs its .json "
                          "card beside it)") from None
@@ -142,6 +142,8 @@ def load_card(path: str | Path, kind: str | None = None) -> ModelCard:
         raise InputError(f"{path}: cannot read model card: {exc.strerror}") from None
     except json.JSONDecodeError as exc:
         raise InputError(f"{path}: model card is not valid JSON: {exc}") from None
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: model card is not UTF-8 text") from None
     if not isinstance(card, dict):
         raise InputError(f"{path}: model card must be a JSON object")
     card_kind = card.get("kind")

@@ -2,15 +2,31 @@
 
 All motion arguments are (n, 3) rotation vectors at ``fs`` Hz; reference first, then
 prediction.
+
+Memory is bounded by design: :func:`evaluate` never makes a copy of the selected frames or
+a transform of a whole file. Pooled figures (MSE, KL, >5 Hz share) are reduced chunk by chunk
+(``CHUNK_FRAMES``), local CCA is computed on batches of its 0.5 s windows, and SPARC on
+windows of at most ``SPARC_WINDOW_S`` (an FFT over a whole long file, padded 16-fold, is what
+once made ``headsync evaluate`` on 10 M frames need 16 GB).
 """
 
 from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
 
 import numpy as np
 from scipy.signal import welch
 from scipy.spatial.transform import Rotation
 
 from headsync.core.rates import FRAME_RATE_HZ
+
+# Frames per step of the streaming reductions (a few MB of temporaries each).
+CHUNK_FRAMES = 65536
+# SPARC is computed on windows of at most this length (its value depends on the length of
+# the profile, so only equal segments compare; `headsync sim` uses the same windows).
+SPARC_WINDOW_S = 5.0
+# Local CCA windows per batched SVD.
+_CCA_BATCH = 1024
 
 
 def sparc(speed: np.ndarray, fs: float, padlevel: int = 4, fc: float = 10.0,
@@ -68,6 +84,33 @@ def angular_speed(rotvec: np.ndarray, fs: float = FRAME_RATE_HZ) -> np.ndarray:
     return np.linalg.norm(rel.as_rotvec(), axis=1) * fs
 
 
+def windowed_sparc(motion: np.ndarray, fs: float = FRAME_RATE_HZ,
+                   window_s: float = SPARC_WINDOW_S) -> float:
+    """Mean SPARC of the angular speed of ``motion`` over consecutive windows of ``window_s``.
+
+    The speed profile (:func:`angular_speed`, n - 1 values) is cut into windows of
+    ``round(window_s * fs)`` values; a last shorter window is kept if at least half as long. A
+    profile no longer than one window is measured whole (so short clips and speaking regions
+    get the plain :func:`sparc`). The speed is computed window by window, so memory does not
+    grow with the length of ``motion``.
+
+    Returns:
+        Mean SPARC of the windows (<= 0).
+    """
+    motion = np.asarray(motion, dtype=float)
+    w = max(2, round(window_s * fs))
+    n_speed = len(motion) - 1
+    if n_speed <= w:
+        return sparc(angular_speed(motion, fs), fs)
+    step = max(1, CHUNK_FRAMES // w) * w  # speed computed for whole windows at a time
+    values = []
+    for c in range(0, n_speed, step):
+        speed = angular_speed(motion[c:c + step + 1], fs)
+        values += [sparc(speed[i:i + w], fs) for i in range(0, len(speed), w)
+                   if min(w, len(speed) - i) >= w // 2]
+    return float(np.mean(values))
+
+
 def mse(reference: np.ndarray, prediction: np.ndarray) -> float:
     """Plain mean squared error over all frames and axes."""
     ref, pred = _pair(reference, prediction)
@@ -103,24 +146,63 @@ def _first_canonical_correlation(x: np.ndarray, y: np.ndarray, tol: float = 1e-1
     return float(min(1.0, s[0]))
 
 
+def _first_cc_batch(x: np.ndarray, y: np.ndarray, tol: float = 1e-10) -> np.ndarray:
+    """:func:`_first_canonical_correlation` of each window of (k, window, d) stacks at once.
+
+    Columns of U beyond a window's rank are zeroed rather than cut off: the largest singular
+    value of U_x^T U_y is the same. NaN where either window is constant.
+    """
+    x = x - x.mean(axis=1, keepdims=True)
+    y = y - y.mean(axis=1, keepdims=True)
+    ux, sx, _ = np.linalg.svd(x, full_matrices=False)
+    uy, sy, _ = np.linalg.svd(y, full_matrices=False)
+    masks = []
+    for s in (sx, sy):
+        top = s.max(axis=1, initial=0.0)
+        masks.append((s > tol * np.maximum(top, 1e-300)[:, None]) & (top > 0)[:, None])
+    mx, my = masks
+    m = np.matmul(np.swapaxes(ux * mx[:, None, :], 1, 2), uy * my[:, None, :])
+    first = np.minimum(1.0, np.linalg.svd(m, compute_uv=False)[:, 0])
+    first[~(mx.any(axis=1) & my.any(axis=1))] = np.nan
+    return first
+
+
+def _local_cca_sum(ref: np.ndarray, pred: np.ndarray, window: int, hop: int
+                   ) -> tuple[float, int]:
+    """(sum, count) of the defined first canonical correlations of one region's windows."""
+    n = len(ref)
+    if n < 2:
+        return 0.0, 0
+    if n <= window:  # one window, as long as the region
+        c = _first_canonical_correlation(ref, pred)
+        return (c, 1) if np.isfinite(c) else (0.0, 0)
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    # (windows, d, window) views: nothing is copied until a batch is centred
+    wr = sliding_window_view(ref, window, axis=0)[::hop]
+    wp = sliding_window_view(pred, window, axis=0)[::hop]
+    total, count = 0.0, 0
+    for i in range(0, len(wr), _CCA_BATCH):
+        batch = _first_cc_batch(np.swapaxes(wr[i:i + _CCA_BATCH], 1, 2),
+                                np.swapaxes(wp[i:i + _CCA_BATCH], 1, 2))
+        ok = np.isfinite(batch)
+        total += float(batch[ok].sum())
+        count += int(ok.sum())
+    return total, count
+
+
 def local_cca(reference: np.ndarray, prediction: np.ndarray, window: int = 50,
               hop: int = 25) -> float:
     """Mean first canonical correlation over ``window``-frame windows every ``hop`` frames.
 
     The paper's local CCA: 500 ms windows with 250 ms overlap at 100 Hz. Windows in which
     either signal is constant (no variance in any direction) have no defined correlation and
-    are left out of the mean; if every window is constant the result is 0.0.
+    are left out of the mean; if every window is constant the result is 0.0. The windows are
+    computed in batches, so memory does not grow with the length of the input.
     """
     ref, pred = _pair(reference, prediction)
-    values = []
-    for start in range(0, max(len(ref) - window, 0) + 1, hop):
-        seg_r, seg_p = ref[start:start + window], pred[start:start + window]
-        if len(seg_r) < 2:
-            continue
-        c = _first_canonical_correlation(seg_r, seg_p)
-        if np.isfinite(c):
-            values.append(c)
-    return float(np.mean(values)) if values else 0.0
+    total, count = _local_cca_sum(ref, pred, window, hop)
+    return total / count if count else 0.0
 
 
 def symmetrised_kl(reference: np.ndarray, prediction: np.ndarray, bins: int = 50,
@@ -148,6 +230,42 @@ def symmetrised_kl(reference: np.ndarray, prediction: np.ndarray, bins: int = 50
     return total / ref.shape[1]
 
 
+def _welch_band_sums(chunks: Iterable[np.ndarray], n: int, fs: float, cutoff_hz: float,
+                     nperseg: int) -> tuple[float, float]:
+    """(power above ``cutoff_hz``, total power) of the Welch PSD of a long signal given in
+    consecutive chunks (n samples in all), summed over its columns.
+
+    Welch's PSD is the mean of the periodograms of half-overlapping segments; it is computed
+    here on blocks of ``_WELCH_SEGMENTS`` whole segments (each block overlapping the next by
+    the segments' overlap) and the blocks' sums are added, so it is scipy's ``welch`` of the
+    whole signal up to summation order (exactly it when the signal fits one block).
+    """
+    nperseg = min(nperseg, n)
+    step = nperseg - nperseg // 2  # scipy's default overlap: nperseg // 2
+    block = nperseg + step * (_WELCH_SEGMENTS - 1)
+    parts: list[tuple[int, float, float]] = []  # (segments, high, total) of each block
+    buf = np.zeros((0, 0))
+
+    def add(x: np.ndarray) -> None:
+        f, pxx = welch(x, fs=fs, nperseg=nperseg, axis=0, detrend="constant")
+        parts.append(((len(x) - nperseg) // step + 1, float(pxx[f > cutoff_hz].sum()),
+                      float(pxx.sum())))
+
+    for chunk in chunks:
+        buf = chunk if not buf.size else np.concatenate([buf, chunk])
+        while len(buf) >= block:
+            add(buf[:block])
+            buf = buf[_WELCH_SEGMENTS * step:]
+    if len(buf) >= nperseg:
+        add(buf)
+    if len(parts) == 1:
+        return parts[0][1], parts[0][2]
+    return (sum(m * h for m, h, _ in parts), sum(m * t for m, _, t in parts))
+
+
+_WELCH_SEGMENTS = 512
+
+
 def hf_power_share(motion: np.ndarray, fs: float = FRAME_RATE_HZ, cutoff_hz: float = 5.0,
                    nperseg: int = 256) -> float:
     """Share of power above ``cutoff_hz`` (Welch PSD, summed over axes): the paper's rule
@@ -155,9 +273,8 @@ def hf_power_share(motion: np.ndarray, fs: float = FRAME_RATE_HZ, cutoff_hz: flo
     x = np.asarray(motion, dtype=float)
     if x.ndim == 1:
         x = x[:, None]
-    f, pxx = welch(x, fs=fs, nperseg=min(nperseg, len(x)), axis=0, detrend="constant")
-    total = float(pxx.sum())
-    return float(pxx[f > cutoff_hz].sum() / total) if total > 0 else 0.0
+    high, total = _welch_band_sums([x], len(x), fs, cutoff_hz, nperseg)
+    return high / total if total > 0 else 0.0
 
 
 def speaking_regions(vad: np.ndarray, min_frames: int = 1) -> list[slice]:
@@ -169,36 +286,99 @@ def speaking_regions(vad: np.ndarray, min_frames: int = 1) -> list[slice]:
             if b - a >= min_frames]
 
 
+def _pieces(regions: list[slice], size: int = CHUNK_FRAMES) -> Iterator[slice]:
+    """Slices of at most ``size`` frames that cover ``regions`` in order."""
+    for r in regions:
+        for a in range(r.start, r.stop, size):
+            yield slice(a, min(a + size, r.stop))
+
+
+def _pooled(ref: np.ndarray, pred: np.ndarray, regions: list[slice], fs: float, bins: int = 50,
+            smoothing: float = 1e-6) -> dict[str, float]:
+    """MSE, normalised MSE, symmetrised KL and >5 Hz shares over the frames of ``regions``
+    pooled (as if concatenated), reduced chunk by chunk: :func:`mse`,
+    :func:`normalised_mse`, :func:`symmetrised_kl` and :func:`hf_power_share` of the
+    concatenation, without making it."""
+    n = sum(r.stop - r.start for r in regions)
+    d = ref.shape[1]
+    # pass 1: sums, squared errors and ranges
+    sum_r = np.zeros(d)
+    sq_err = np.zeros(d)
+    lo = np.full(d, np.inf)
+    hi = np.full(d, -np.inf)
+    for s in _pieces(regions):
+        r, p = ref[s], pred[s]
+        sum_r += r.sum(axis=0)
+        sq_err += ((p - r) ** 2).sum(axis=0)
+        lo = np.minimum(lo, np.minimum(r.min(axis=0), p.min(axis=0)))
+        hi = np.maximum(hi, np.maximum(r.max(axis=0), p.max(axis=0)))
+    mean_r = sum_r / n
+    # pass 2: the reference's variance about its mean, the histograms
+    dev = np.zeros(d)
+    hist_r = np.zeros((d, bins))
+    hist_p = np.zeros((d, bins))
+    spread = hi > lo
+    for s in _pieces(regions):
+        r, p = ref[s], pred[s]
+        dev += ((r - mean_r) ** 2).sum(axis=0)
+        for k in np.flatnonzero(spread):
+            hist_r[k] += np.histogram(r[:, k], bins=bins, range=(lo[k], hi[k]))[0]
+            hist_p[k] += np.histogram(p[:, k], bins=bins, range=(lo[k], hi[k]))[0]
+    per_axis = sq_err / n
+    var = dev / n
+    ok = var > 0
+    kl = 0.0
+    for k in np.flatnonzero(spread):
+        pk = hist_r[k] / hist_r[k].sum() + smoothing
+        qk = hist_p[k] / hist_p[k].sum() + smoothing
+        pk, qk = pk / pk.sum(), qk / qk.sum()
+        kl += float(np.sum(pk * np.log(pk / qk)) + np.sum(qk * np.log(qk / pk)))
+    out = {"mse": float(per_axis.mean()),
+           "normalised_mse": float(np.mean(per_axis[ok] / var[ok])) if ok.any()
+           else float(per_axis.mean()),
+           "symmetrised_kl": kl / d}
+    for key, x in (("hf_share_reference", ref), ("hf_share_prediction", pred)):
+        high, total = _welch_band_sums((x[s] for s in _pieces(regions)), n, fs, 5.0, 256)
+        out[key] = high / total if total > 0 else 0.0
+    return out
+
+
 def evaluate(reference: np.ndarray, prediction: np.ndarray, vad: np.ndarray | None = None,
              fs: float = FRAME_RATE_HZ) -> dict[str, float]:
     """All metrics of the paper, restricted to speaking regions when ``vad`` is given.
 
-    MSE, normalised MSE and KL are pooled over the selected frames; local CCA and SPARC are
-    computed per speaking region (windows do not straddle a pause) and averaged, weighted by
-    region length; SPARC is the absolute value (as the paper reports it) for reference and
-    prediction.
+    MSE, normalised MSE, KL and the >5 Hz shares are pooled over the selected frames; local
+    CCA and SPARC are computed per speaking region (windows do not straddle a pause; without
+    ``vad`` the whole input is one region): each region's value, averaged weighted by
+    region length. Local CCA of a region is the mean over its 0.5 s windows. SPARC of a
+    region is :func:`windowed_sparc`: a region up to ``SPARC_WINDOW_S`` long is measured
+    whole (the paper's per-region SPARC), a longer one (and a long input without ``vad``) as
+    the mean over its 5 s windows; it is reported as an absolute value (as the paper reports
+    it) for reference and prediction.
+
+    Memory stays bounded: no copy of the selected frames is made and every figure is reduced
+    window by window or chunk by chunk (see the module docstring).
     """
     ref, pred = _pair(reference, prediction)
     regions = [slice(0, len(ref))] if vad is None else speaking_regions(vad[:len(ref)], 2)
     if not regions:
         raise ValueError("the voice-activity mask has no speaking region")
-    sel_r = np.concatenate([ref[r] for r in regions])
-    sel_p = np.concatenate([pred[r] for r in regions])
     weights = np.array([r.stop - r.start for r in regions], dtype=float)
 
     def weighted(fn) -> float:
         return float(np.average([fn(r) for r in regions], weights=weights))
 
+    pooled = _pooled(ref, pred, regions, fs)
     return {
-        "frames": len(sel_r),
-        "mse": mse(sel_r, sel_p),
-        "normalised_mse": normalised_mse(sel_r, sel_p),
+        "frames": int(weights.sum()),
+        "mse": pooled["mse"],
+        "normalised_mse": pooled["normalised_mse"],
         "local_cca": weighted(lambda r: local_cca(ref[r], pred[r])),
-        "symmetrised_kl": symmetrised_kl(sel_r, sel_p),
-        "sparc_reference": weighted(lambda r: abs(sparc(angular_speed(ref[r], fs), fs))),
-        "sparc_prediction": weighted(lambda r: abs(sparc(angular_speed(pred[r], fs), fs))),
-        "hf_share_reference": hf_power_share(sel_r, fs),
-        "hf_share_prediction": hf_power_share(sel_p, fs),
+        "symmetrised_kl": pooled["symmetrised_kl"],
+        "sparc_reference": weighted(lambda r: abs(windowed_sparc(ref[r], fs))),
+        "sparc_prediction": weighted(lambda r: abs(windowed_sparc(pred[r], fs))),
+        "hf_share_reference": pooled["hf_share_reference"],
+        "hf_share_prediction": pooled["hf_share_prediction"],
     }
 
 

@@ -6,14 +6,19 @@ rx (pitch), ry (yaw), rz (roll). Readers accept any constant rate and resample t
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import logging
 import math
+from array import array
+from collections.abc import Iterator
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 
 from headsync.core.errors import InputError
+from headsync.core.files import atomic_output
 from headsync.core.rates import FRAME_RATE_HZ
 
 log = logging.getLogger(__name__)
@@ -22,6 +27,64 @@ MOTION_HEADER = ("time", "rx", "ry", "rz")
 # timestamps are rounded to the millisecond (OpenFace writes 0.033, 0.067, 0.100, ...).
 RATE_TOLERANCE = 0.02
 TIME_ROUNDING_S = 0.0011
+# Largest rotation-vector component a motion file may hold (16 turns; a head turns < 1).
+MAX_ROTATION_RAD = 100.0
+
+
+class MotionCsvWriter:
+    """Rows of a motion CSV (or any ``time`` + three columns CSV) written block by block.
+
+    The header is written at once; each :meth:`write` appends its rows with the times
+    continuing from the rows before, so a long run is written as it comes instead of held.
+
+    Args:
+        fh: a text file opened with ``newline=""``.
+        name: what to call the file in messages.
+        header: the four column names (default ``time,rx,ry,rz``).
+        fs: rows per second (the time column is ``t0 + i / fs``).
+        t0: time of the first row.
+    """
+
+    def __init__(self, fh: IO[str], name: str | Path = "motion CSV",
+                 header: tuple[str, ...] = MOTION_HEADER, fs: float = FRAME_RATE_HZ,
+                 t0: float = 0.0) -> None:
+        self.name = str(name)
+        self.fs = float(fs)
+        self.t0 = t0
+        self.rows = 0
+        self._writer = csv.writer(fh)
+        self._writer.writerow(header)
+
+    def write(self, values: np.ndarray) -> None:
+        """Append (n, 3) values (radians) as the next n rows.
+
+        Raises:
+            InputError: wrong shape, or NaN/inf values (nothing of the block is written).
+        """
+        values = np.asarray(values, dtype=float)
+        if values.ndim != 2 or values.shape[1] != 3:
+            raise InputError(f"{self.name}: motion must have shape (n, 3), got {values.shape}")
+        if not np.all(np.isfinite(values)):
+            raise InputError(f"{self.name}: refusing to write NaN or inf motion")
+        times = self.t0 + (self.rows + np.arange(len(values))) / self.fs
+        self._writer.writerows([f"{t:.6f}", f"{a:.9g}", f"{b:.9g}", f"{c:.9g}"]
+                               for t, (a, b, c) in zip(times.tolist(), values.tolist(),
+                                                       strict=True))
+        self.rows += len(values)
+
+
+@contextlib.contextmanager
+def motion_csv_output(path: str | Path, header: tuple[str, ...] = MOTION_HEADER,
+                      fs: float = FRAME_RATE_HZ, t0: float = 0.0
+                      ) -> Iterator[MotionCsvWriter]:
+    """A :class:`MotionCsvWriter` on ``path``, written atomically.
+
+    The rows go to a temporary file beside ``path`` (:func:`~headsync.core.files.atomic_output`)
+    that replaces ``path`` only when the ``with`` block ends without an error, so a failed or
+    interrupted run leaves no half file.
+    """
+    with atomic_output(path, "w", newline="", encoding="utf-8") as fh:
+        yield MotionCsvWriter(fh, path, header, fs, t0)
 
 
 def write_motion_csv(path: str | Path, motion: np.ndarray, fs: float = FRAME_RATE_HZ,
@@ -34,12 +97,8 @@ def write_motion_csv(path: str | Path, motion: np.ndarray, fs: float = FRAME_RAT
         raise InputError(f"{path}: refusing to write NaN or inf motion")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    times = t0 + np.arange(len(motion)) / fs
-    with path.open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(MOTION_HEADER)
-        for t, (rx, ry, rz) in zip(times, motion, strict=True):
-            w.writerow([f"{t:.6f}", f"{rx:.9g}", f"{ry:.9g}", f"{rz:.9g}"])
+    with atomic_output(path, "w", newline="") as fh:
+        MotionCsvWriter(fh, path, fs=fs, t0=t0).write(motion)
 
 
 def _parse_float(text: str, path: Path, line: int, column: str) -> float:
@@ -52,15 +111,35 @@ def _parse_float(text: str, path: Path, line: int, column: str) -> float:
     return value
 
 
-def _read_columns(path: Path, columns: tuple[str, ...], strip_header: bool = False
-                  ) -> tuple[dict[str, np.ndarray], list[int]]:
+@contextlib.contextmanager
+def _text_errors(path: Path) -> Iterator[None]:
+    """Turn a CSV that is not UTF-8 text, or fails part-way, into an InputError naming it."""
     try:
-        fh = path.open(newline="")
+        yield
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{path}: not UTF-8 text (byte {exc.object[exc.start]:#04x}); save "
+                         "the CSV as UTF-8") from None
+    except csv.Error as exc:
+        raise InputError(f"{path}: not a readable CSV file: {exc}") from None
+    except OSError as exc:  # a folder, or a read error part-way
+        raise InputError(f"{path}: cannot read: {exc.strerror}") from None
+
+
+def _read_columns(path: Path, columns: tuple[str, ...], strip_header: bool = False
+                  ) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The named columns as float64 arrays, and each data row's line number.
+
+    Values are gathered in typed arrays (8 bytes each), not lists of Python floats, so a
+    file of n rows costs (columns + 1) * 8 * n bytes however long it is.
+    """
+    try:
+        # utf-8-sig: a spreadsheet's byte-order mark is not part of the first column's name
+        fh = path.open(newline="", encoding="utf-8-sig")
     except FileNotFoundError:
         raise InputError(f"{path}: file not found") from None
     except OSError as exc:
         raise InputError(f"{path}: cannot read: {exc.strerror}") from None
-    with fh:
+    with _text_errors(path), fh:
         reader = csv.reader(fh)
         header = next(reader, None)
         if header is None:
@@ -70,24 +149,25 @@ def _read_columns(path: Path, columns: tuple[str, ...], strip_header: bool = Fal
         if missing:
             raise InputError(f"{path}:1: missing column(s) {', '.join(missing)} "
                              f"(header is {','.join(names)})")
-        index = {c: names.index(c) for c in columns}
-        values: dict[str, list[float]] = {c: [] for c in columns}
-        lines: list[int] = []
+        picks = [(names.index(c), c, array("d")) for c in columns]
+        lines = array("q")
+        width = len(names)
         for row in reader:
             line = reader.line_num
             if not row or all(not cell.strip() for cell in row):
                 continue
-            if len(row) < len(names):
-                raise InputError(f"{path}:{line}: expected {len(names)} fields, got {len(row)}")
-            for c in columns:
-                values[c].append(_parse_float(row[index[c]], path, line, c))
+            if len(row) < width:
+                raise InputError(f"{path}:{line}: expected {width} fields, got {len(row)}")
+            for i, c, values in picks:
+                values.append(_parse_float(row[i], path, line, c))
             lines.append(line)
     if not lines:
         raise InputError(f"{path}: no data rows after the header")
-    return {c: np.asarray(v) for c, v in values.items()}, lines
+    return ({c: np.frombuffer(values, dtype=np.float64) for _, c, values in picks},
+            np.frombuffer(lines, dtype=np.int64))
 
 
-def _check_times(times: np.ndarray, lines: list[int], path: Path) -> float:
+def _check_times(times: np.ndarray, lines: np.ndarray, path: Path) -> float:
     """Check strictly increasing, constant-rate times; return the rate in Hz."""
     steps = np.diff(times)
     bad = np.flatnonzero(steps <= 0)
@@ -96,7 +176,8 @@ def _check_times(times: np.ndarray, lines: list[int], path: Path) -> float:
         raise InputError(f"{path}:{lines[i]}: time {times[i]:g} is not after the previous "
                          f"{times[i - 1]:g} (time must increase)")
     if steps.size == 0:
-        return float(FRAME_RATE_HZ)
+        raise InputError(f"{path}: one frame only; a motion needs at least two (one row has "
+                         "no rate)")
     step = float((times[-1] - times[0]) / (len(times) - 1))
     off = np.flatnonzero(np.abs(steps - step) > max(RATE_TOLERANCE * step, TIME_ROUNDING_S))
     if off.size:
@@ -132,6 +213,15 @@ def read_motion_csv(path: str | Path) -> np.ndarray:
     cols, lines = _read_columns(path, MOTION_HEADER)
     fs = _check_times(cols["time"], lines, path)
     motion = np.stack([cols["rx"], cols["ry"], cols["rz"]], axis=1)
+    # A rotation vector's length is an angle: values of many turns are no head pose (and
+    # beyond ~1e154 its length overflows, so the rotation maths cannot even start).
+    huge = np.flatnonzero(np.abs(motion).max(axis=1) > MAX_ROTATION_RAD)
+    if huge.size:
+        i = int(huge[0])
+        k = int(np.argmax(np.abs(motion[i])))
+        raise InputError(f"{path}:{lines[i]}: column {MOTION_HEADER[k + 1]!r}: "
+                         f"{motion[i, k]:g} rad is not a head rotation (|value| must be <= "
+                         f"{MAX_ROTATION_RAD:g} rad; motion CSVs are in radians)")
     return resample_to_frame_rate(motion, fs)
 
 
@@ -180,7 +270,7 @@ def write_vad_csv(path: str | Path, speaking: np.ndarray, fs: float = FRAME_RATE
     """Write a voice-activity mask as ``time,speaking`` rows."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="") as fh:
+    with atomic_output(path, "w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
         w.writerow(("time", "speaking"))
         for i, s in enumerate(np.asarray(speaking, dtype=bool)):

@@ -17,7 +17,8 @@ Look-ahead: :meth:`Pipeline.lookahead_breakdown` gives each stage's algorithmic 
 ms (MFCC window past the frame centre, regressor future context, filter window) and
 :attr:`Pipeline.lookahead_ms` their sum; the mapper adds none.
 
-:func:`predict_wav` runs the same streaming objects over an audio file as fast as possible.
+:func:`predict_wav` runs the same streaming objects over an audio file as fast as possible;
+:class:`AudioFileStream` streams a file through them in bounded memory (``headsync predict``).
 """
 
 from __future__ import annotations
@@ -25,13 +26,15 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from headsync.controller.audio.ingest import read_conditioned
+from headsync.controller.audio.conditioning import InputConditioner, exact_block_samples
+from headsync.controller.audio.ingest import AudioReader, read_conditioned
 from headsync.controller.config import MODES
 from headsync.controller.features import StreamingMfcc
 from headsync.controller.filters import make_filter
@@ -397,16 +400,100 @@ def build_pipeline(config: PipelineConfig, mode: str | None = None, *,
 read_wav = read_conditioned
 
 
+def _reblock(chunks: Iterable[np.ndarray], size: int) -> Iterator[np.ndarray]:
+    """The samples of ``chunks`` again, in blocks of exactly ``size`` (the last may be short)."""
+    pending: list[np.ndarray] = []
+    held = 0
+    for chunk in chunks:
+        pending.append(chunk)
+        held += len(chunk)
+        if held < size:
+            continue
+        buf = np.concatenate(pending) if len(pending) > 1 else pending[0]
+        stop = len(buf) - len(buf) % size
+        for i in range(0, stop, size):
+            yield buf[i:i + size]
+        pending, held = ([buf[stop:]], len(buf) - stop) if stop < len(buf) else ([], 0)
+    if held:
+        yield np.concatenate(pending)
+
+
+class AudioFileStream:
+    """An audio file streamed through a pipeline block by block, in bounded memory.
+
+    The batch twin of :class:`~headsync.controller.audio.WavSource`: the file is decoded a
+    second at a time (:class:`~headsync.controller.audio.ingest.AudioReader`), conditioned as
+    :func:`read_wav` conditions it (in blocks of a multiple of
+    :func:`~headsync.controller.audio.conditioning.exact_block_samples`, so the samples are
+    bit for bit :func:`read_wav`'s) and pushed in blocks of ``block_samples`` as
+    :meth:`Pipeline.run` pushes them. So :meth:`frames` gives exactly the frames of
+    ``pipeline.run(read_wav(path))``, while memory holds a few seconds of audio however long
+    the file is.
+
+    The header is checked when the stream is made (a bad file fails before any output is
+    opened); the file is closed when :meth:`frames` ends or by :meth:`close`.
+
+    Args:
+        path: the audio file (WAV, FLAC, OGG/Opus, MP3; any rate or channel count).
+        block_samples: samples per push.
+        dc_block: run the DC blocker of the input conditioning.
+
+    Raises:
+        InputError: as :func:`read_wav`, for everything the header shows.
+    """
+
+    def __init__(self, path: str | Path, block_samples: int = PREDICT_BLOCK_SAMPLES, *,
+                 dc_block: bool = True) -> None:
+        self.reader = AudioReader(path, SAMPLE_RATE_HZ)
+        self.block_samples = int(block_samples)
+        self.dc_block = dc_block
+        self.samples = 0  # 16 kHz samples pushed so far
+
+    def close(self) -> None:
+        """Close the file (safe to call twice)."""
+        self.reader.close()
+
+    def frames(self, pipeline: Pipeline) -> Iterator[Frames]:
+        """Push the whole file through ``pipeline``; yield each push's frames, then the flush's.
+
+        Raises:
+            InputError: the file cannot be decoded to its end (truncated or corrupt).
+        """
+        conditioner = InputConditioner(name=self.reader.path.name, dc_block=self.dc_block,
+                                       warn_silence=False)
+        step = exact_block_samples(SAMPLE_RATE_HZ)
+        exact = max(1, round(self.block_samples / step)) * step
+        self.samples = 0
+        try:
+            conditioned = (conditioner.process(b)
+                           for b in _reblock(self.reader.chunks(), exact))
+            for block in _reblock(conditioned, self.block_samples):
+                self.samples += len(block)
+                frames = pipeline.push(block)
+                if len(frames):
+                    yield frames
+        finally:
+            self.close()
+        conditioner.warn_if_all_silent()
+        yield pipeline.flush()
+
+
 def run_wav(path: str | Path, config: PipelineConfig, mode: str | None = None,
             filter_method: str | None = None, profile: RobotProfile | None = None) -> Frames:
     """Run the streaming pipeline over an audio file as fast as possible; all frames out.
 
+    The audio is streamed (:class:`AudioFileStream`); only the frames are held.
+
     Raises:
         InputError: bad audio file (WAV, FLAC, OGG, MP3), model or config.
     """
-    audio = read_wav(path)
-    pipeline = build_pipeline(config, mode, filter_method=filter_method, profile=profile)
-    return pipeline.run(audio)
+    stream = AudioFileStream(path)
+    try:
+        pipeline = build_pipeline(config, mode, filter_method=filter_method, profile=profile)
+    except BaseException:
+        stream.close()
+        raise
+    return Frames.concat(list(stream.frames(pipeline)))
 
 
 def predict_wav(path: str | Path, config: PipelineConfig, mode: str | None = None,
@@ -421,4 +508,5 @@ def predict_wav(path: str | Path, config: PipelineConfig, mode: str | None = Non
     return run_wav(path, config, mode, filter_method).filtered
 
 
-__all__ = ["Frames", "Pipeline", "build_pipeline", "predict_wav", "read_wav", "run_wav"]
+__all__ = ["AudioFileStream", "Frames", "Pipeline", "build_pipeline", "predict_wav", "read_wav",
+           "run_wav"]

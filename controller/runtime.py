@@ -61,6 +61,7 @@ from headsync.controller.status import StatusLine, StatusSnapshot
 from headsync.controller.telemetry import TelemetryWriter, TickRow
 from headsync.core.errors import InputError, RuntimeFailure
 from headsync.core.head import JOINT_ORDER
+from headsync.core.servo_lag import lead_ticks
 
 if TYPE_CHECKING:
     from headsync.controller.config import PipelineConfig
@@ -107,6 +108,7 @@ class _Pending:
     filtered: np.ndarray
     target: np.ndarray
     late: bool
+    written: bool = False  # written to at least one joint
 
 
 class AudioFeeder:
@@ -246,7 +248,22 @@ class Runtime:
         source_ms = 1e3 * float(getattr(source, "delivery_margin_s", 0.0) or 0.0)
         self.delay_breakdown = {"lookahead": self.lookahead_ms, "block": config.audio.block_ms,
                                 "source": source_ms, "margin": rt.latency_margin_ms}
-        self.delay_s = sum(self.delay_breakdown.values()) / 1e3
+        # Capture -> the earliest time a frame is ready and can be written (its first write).
+        self.command_delay_s = sum(self.delay_breakdown.values()) / 1e3
+        # Lag compensation: joint j is written lead_ticks[j] ticks before the frame's
+        # presentation time, its servo lag (profile lag_ms) rounded to ticks, so that the
+        # head *arrives* at the presentation time. No frame is ready earlier than
+        # command_delay_s after its capture (the worst-placed frame of every filter batch
+        # needs the whole look-ahead), so the lead is added to the presentation delay.
+        self.servo_lag_ms = np.array([float(getattr(profile.joint(j), "lag_ms", 0.0) or 0.0)
+                                      for j in JOINT_ORDER])
+        self.lead_ticks = lead_ticks(self.servo_lag_ms, rt.control_rate_hz)
+        self._lead_s = self.lead_ticks * self.dt
+        self._lead_max_s = float(self._lead_s.max())
+        self.delay_breakdown["servo_lead"] = self._lead_max_s * 1e3
+        # Presentation delay D: capture -> the head at the frame's pose; the sound is delayed
+        # by this much with --play-audio.
+        self.delay_s = self.command_delay_s + self._lead_max_s
         self.meta.setdefault("late_policy", self.policy)
         self._telemetry = None
         if telemetry_path:
@@ -254,6 +271,8 @@ class Runtime:
                 **self.meta, "lookahead_ms": self.lookahead_ms,
                 "lookahead_breakdown_ms": self.breakdown,
                 "presentation_delay_ms": self.delay_s * 1e3,
+                "command_delay_ms": self.command_delay_s * 1e3,
+                "servo_lead_ms": (self._lead_s * 1e3).tolist(),
                 "control_rate_hz": rt.control_rate_hz})
         self.feeder = AudioFeeder(source, config.audio.queue_blocks,
                                   on_block=player.push if player is not None else None)
@@ -265,6 +284,9 @@ class Runtime:
         self._last_wake: float | None = None
         self._skip_period = False
         self._pending: deque[_Pending] = deque()
+        # Frames already written to the joints with the longest lead, not yet to all.
+        self._active: deque[_Pending] = deque()
+        self._caught_up = True  # every joint shows the newest frame written
         self._max_pending = math.ceil(self.delay_s / self.dt) + config.audio.queue_blocks + 50
         self._last_target = self.neutral.copy()
         self._last_sent = self.neutral.copy()
@@ -351,11 +373,23 @@ class Runtime:
                 _close_quietly(self.player)
             if self.summary_path is not None:
                 self._write_summary()
+        # A head that may still be under torque fails the run (exit 1) whatever else happened,
+        # and the last line says which servos (the driver's report, core/head.py).
+        unsafe = self._unsafe_shutdown()
         if error is not None:
+            if unsafe:
+                raise RuntimeFailure(f"{error}; {unsafe}") from error
             if isinstance(error, InputError | RuntimeFailure):
                 raise error
             raise RuntimeFailure(f"{type(error).__name__}: {error}") from error
+        if unsafe:
+            raise RuntimeFailure(unsafe)
         return self.summary
+
+    def _unsafe_shutdown(self) -> str:
+        """The driver's line naming servos not confirmed safe at stop ('' if none or unknown)."""
+        report = getattr(self.driver, "shutdown_report", None)
+        return "" if report is None or report.safe else report.message()
 
     # --- phases -----------------------------------------------------------------------------
 
@@ -412,7 +446,7 @@ class Runtime:
                 self.compute_ms.append((time.monotonic() - t0) * 1e3)
                 flushed = True
             self._play_tick(wake)
-            if flushed and not self._pending:
+            if flushed and not self._pending and self._caught_up:
                 self._stop_reason = self._stop_reason or "end of input"
                 return
             if self.duration_s is not None and time.monotonic() - self._stream_start \
@@ -455,7 +489,7 @@ class Runtime:
                             int(frames.index[i]))
                 target = self._last_target.copy()
             pts = float(frames.t_capture[i]) + self.delay_s
-            late = pts <= late_before
+            late = pts - self._lead_max_s <= late_before  # missed its first (earliest) write
             self.frames_produced += 1
             if late:
                 self.late_frames += 1
@@ -466,30 +500,67 @@ class Runtime:
             self._drop(self._pending.popleft(), "overflow")
 
     def _play_tick(self, wake: float) -> None:
-        """Write this tick's frame (or hold) and record it."""
+        """Write this tick's frame (or hold) and record it.
+
+        Joint j shows frame i from the tick nearest to ``pts_i - lead_j`` (its servo lag
+        early, see ``__init__``); with no lag every joint shows it at ``pts_i``. The frame a
+        row and its latency refer to is the one newly written to the joints with the
+        longest lead (its first write).
+        """
         due: list[_Pending] = []
         # Frames due by the nearest tick. After a late wake-up the frame nearest to *now* is
         # the right one to show (latency stays at the presentation delay); the ones before
         # it are superseded.
         horizon = max(self._deadline, time.monotonic()) + self.dt / 2
-        while self._pending and self._pending[0].pts <= horizon:
+        while self._pending and self._pending[0].pts - self._lead_max_s <= horizon:
             due.append(self._pending.popleft())
         if self.policy == "skip":
             for f in due:
                 if f.late:
                     self._drop(f, "late")
             due = [f for f in due if not f.late]
-        for f in due[:-1]:
-            self._drop(f, "superseded")
-        chosen = due[-1] if due else None
-        target = chosen.target if chosen is not None else self._last_target
+        self._active.extend(due)
+        target = self._last_target.copy()
+        # The joints with the longest lead first: a frame they skip (several due at once) is
+        # superseded for every joint, so each frame is written to all joints or to none.
+        order = np.argsort(-self._lead_s, kind="stable")
+        newest: list[_Pending | None] = [None] * len(order)
+        for rank, j in enumerate(order):
+            lead = self._lead_s[j]
+            pick = None
+            for f in self._active:
+                if f.pts - lead > horizon:
+                    break
+                pick = f
+            newest[j] = pick
+            if pick is not None:
+                target[j] = pick.target[j]
+            if rank == 0 and pick is not None:
+                kept: deque[_Pending] = deque()
+                for f in self._active:
+                    if f is not pick and not f.written and f.pts <= pick.pts:
+                        self._drop(f, "superseded")
+                    else:
+                        kept.append(f)
+                self._active = kept
+        first = newest[int(order[0])]
+        chosen = first if first is not None and not first.written else None
+        if first is not None:
+            first.written = True
+        # Frames older than what the last-written joint shows are done with.
+        last = newest[int(order[-1])]
+        while last is not None and self._active and self._active[0] is not last:
+            f = self._active.popleft()
+            if not f.written:
+                self._drop(f, "superseded")
+        self._caught_up = not self._active or self._active[-1] is last
         t_written, sent = self._write(target)
         row = TickRow(tick=self._tick, t=t_written, phase="hold", target=target, sent=sent,
                       read=self._read(), wake_late_ms=(wake - self._deadline) * 1e3)
+        self._last_target = target
         if chosen is None:
             self.held_ticks += 1
         else:
-            self._last_target = chosen.target
             latency = (t_written - chosen.t_capture) * 1e3
             self.latencies_ms.append(latency)
             self._recent_lat.append(latency)
@@ -505,6 +576,10 @@ class Runtime:
         """Frames still waiting when the run stops are recorded as dropped ("stop")."""
         while self._pending:
             self._drop(self._pending.popleft(), "stop")
+        while self._active:
+            f = self._active.popleft()
+            if not f.written:
+                self._drop(f, "stop")
 
     def _drop(self, f: _Pending, why: str) -> None:
         self.dropped_frames += 1
@@ -663,6 +738,7 @@ class Runtime:
             "lookahead_breakdown_ms": self.breakdown,
             "presentation_delay_ms": self.delay_s * 1e3,
             "presentation_delay_breakdown_ms": self.delay_breakdown,
+            **self.head_latency(),
             "latency_ms": _stats(self.latencies_ms),
             "loop_jitter_ms": _stats(jitter),
             "loop_period_ms": {"mean": float(periods.mean()) if len(periods) else None},
@@ -677,17 +753,55 @@ class Runtime:
             "stopped_by": "error" if error is not None else (self._stop_reason or "end of input"),
             "error": None if error is None else str(error),
             "telemetry": str(self._telemetry.path) if self._telemetry is not None else None,
+            # Per servo, how the head was left ("torque off, confirmed", ...); drivers without
+            # a bus to confirm on report none.
+            "shutdown": _shutdown_outcome(self.driver),
+        }
+
+    def head_latency(self) -> dict[str, Any]:
+        """When the sound plays and when the head gets there, next to the command latency.
+
+        ``latency_ms`` (measured) is capture -> the frame's first write (the joints with the
+        longest lead); joint j is written ``lead_max - lead_j`` later and arrives its
+        ``lag_ms`` after that. ``speech_to_motion_ms`` is that arrival, measured latency p50
+        plus the profile's lag (the mean over the joints; per joint in ``..._by_joint``), the
+        same as ``audio_delay_ms`` up to the rounding of each lag to whole ticks. With no lag
+        in the profile (``servo_lag_known`` false) it is the command latency only.
+        """
+        lat = _pct(self.latencies_ms, 50)
+        first = self.command_delay_s * 1e3 if lat is None else lat
+        lead = self._lead_s * 1e3
+        arrive = first + (self._lead_max_s * 1e3 - lead) + self.servo_lag_ms
+        return {
+            "audio_delay_ms": self.delay_s * 1e3,
+            "command_delay_ms": self.command_delay_s * 1e3,
+            "servo_lag_ms": dict(zip(JOINT_ORDER, self.servo_lag_ms.tolist(), strict=True)),
+            "servo_lead_ms": dict(zip(JOINT_ORDER, lead.tolist(), strict=True)),
+            "servo_lag_known": bool(np.all(self.servo_lag_ms > 0)),
+            "speech_to_motion_ms": float(np.mean(arrive)),
+            "speech_to_motion_by_joint_ms": dict(zip(JOINT_ORDER, arrive.tolist(), strict=True)),
         }
 
     def _write_summary(self) -> None:
         path = self.summary_path
         if path is None:  # no --summary-json
             return
+        from headsync.core.errors import InputError
+        from headsync.core.files import write_text_atomically
+
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_text(json.dumps(self.summary, indent=2) + "\n")
+            write_text_atomically(path, json.dumps(self.summary, indent=2) + "\n")
         except OSError as exc:
             log.error("cannot write the summary %s: %s", self.summary_path, exc.strerror)
+        except InputError as exc:
+            log.error("cannot write the summary: %s", exc)
+
+
+def _shutdown_outcome(driver: Any) -> dict[str, str] | None:
+    """``{joint: outcome}`` of the driver's safe-state sequence, or None without one."""
+    report = getattr(driver, "shutdown_report", None)
+    return None if report is None else report.as_dict()
 
 
 class _DriverError(RuntimeFailure):

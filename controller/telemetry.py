@@ -145,6 +145,14 @@ class TelemetryWriter:
         self._fh = None
 
 
+def _parses(kind: type, text: str) -> bool:
+    try:
+        kind(text)
+    except ValueError:
+        return False
+    return True
+
+
 def read_telemetry(path: str | Path) -> Telemetry:
     """Read a telemetry CSV, including one cut short by a crash.
 
@@ -153,7 +161,10 @@ def read_telemetry(path: str | Path) -> Telemetry:
     """
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{path}: not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset "
+                         f"{exc.start}), so not a headsync telemetry file") from None
     except OSError as exc:
         raise InputError(f"telemetry file {path}: {exc.strerror}") from None
     lines = text.split("\n")
@@ -166,26 +177,40 @@ def read_telemetry(path: str | Path) -> Telemetry:
         meta = json.loads(complete[0][len(MAGIC):])
     except json.JSONDecodeError as exc:
         raise InputError(f"{path}: bad metadata line: {exc}") from None
+    if not isinstance(meta, dict):
+        raise InputError(f"{path}:1: bad metadata line: expected a JSON object, got "
+                         f"{type(meta).__name__}")
     header = complete[1].split(",")
     if tuple(header) != COLUMNS:
         raise InputError(f"{path}: unexpected columns {header[:4]}...")
     summary = None
     rows: list[list[str]] = []
-    for line in complete[2:]:
+    line_nos: list[int] = []
+    for line_no, line in enumerate(complete[2:], start=3):
         if line.startswith(SUMMARY):
-            summary = json.loads(line[len(SUMMARY):])
+            try:
+                summary = json.loads(line[len(SUMMARY):])
+            except json.JSONDecodeError as exc:
+                raise InputError(f"{path}:{line_no}: bad summary line: {exc}") from None
             continue
         parts = line.split(",")
         if len(parts) == len(COLUMNS):
             rows.append(parts)
+            line_nos.append(line_no)
     cols: dict[str, np.ndarray] = {}
     table = list(zip(*rows, strict=True)) if rows else [()] * len(COLUMNS)
     for name, values in zip(COLUMNS, table, strict=True):
         if name in TEXT_COLUMNS:
             cols[name] = np.array(values, dtype=str)
-        elif name in INT_COLUMNS:
-            cols[name] = np.array([int(v) for v in values], dtype=np.int64)
-        else:
-            cols[name] = np.array([float(v) for v in values], dtype=float)
+            continue
+        kind = int if name in INT_COLUMNS else float
+        try:
+            cols[name] = np.array([kind(v) for v in values],
+                                  dtype=np.int64 if kind is int else float)
+        except ValueError:
+            i = next(i for i, v in enumerate(values) if not _parses(kind, v))
+            raise InputError(f"{path}:{line_nos[i]}: column {name!r}: not "
+                             f"{'an integer' if kind is int else 'a number'}: "
+                             f"{values[i]!r}") from None
     return Telemetry(meta=meta, columns=cols, summary=summary, truncated=truncated,
                      path=str(path))

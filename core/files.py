@@ -29,24 +29,52 @@ def _same_file(a: Path, b: Path) -> bool:
         return False
 
 
-def check_outputs(outputs: Iterable[tuple[str, str | os.PathLike[str]]],
-                  inputs: Iterable[str | os.PathLike[str]] = ()) -> list[Path]:
+def _writable(path: Path) -> bool:
+    """Whether ``path`` (a file, or a folder to create files in) may be written.
+
+    For root, :func:`os.access` says yes to everything; a file or folder without any write
+    permission bit was made read-only on purpose, and is refused for root too.
+    """
+    mode = os.W_OK | (os.X_OK if path.is_dir() else 0)
+    if not os.access(path, mode):
+        return False
+    try:
+        return os.geteuid() != 0 or bool(path.stat().st_mode & 0o222)
+    except OSError:
+        return False
+
+
+def _existing_ancestor(folder: Path) -> Path:
+    """``folder`` or its nearest ancestor that exists."""
+    while not folder.exists() and folder.parent != folder:
+        folder = folder.parent
+    return folder
+
+
+def check_outputs(outputs: Iterable[tuple[str, str | os.PathLike[str] | None]],
+                  inputs: Iterable[str | os.PathLike[str] | None] = (), *,
+                  make_folders: bool = False) -> list[Path]:
     """Refuse outputs that would fail or destroy something, before the work starts.
 
     Args:
         outputs: (what, path) pairs, ``what`` naming the output for the message (a flag such
-            as ``--telemetry`` or ``OUT``).
-        inputs: the files the command reads.
+            as ``--telemetry`` or ``OUT``); a pair whose path is None or empty (an optional
+            output not asked for) is skipped.
+        inputs: the files the command reads (None or empty entries are skipped).
+        make_folders: a missing folder of an output is accepted if it can be made (its
+            nearest existing parent is a writable folder); the writer makes it. Nothing is
+            created here: a check that passes must leave no trace when the work then fails.
 
     Returns:
-        The output paths, in order.
+        The output paths given, in order.
 
     Raises:
         InputError: an output is a folder, is an input, is also another output, or its folder
-            is missing or not writable.
+            is missing (without ``make_folders``), not a folder or not writable, or the file
+            exists and is read-only.
     """
-    named = [(what, Path(path)) for what, path in outputs]
-    ins = [Path(p) for p in inputs]
+    named = [(what, Path(path)) for what, path in outputs if path]
+    ins = [Path(p) for p in inputs if p]
     for i, (what, path) in enumerate(named):
         if path.is_dir():
             raise InputError(f"{what} {path}: is a folder; give a file name")
@@ -61,12 +89,52 @@ def check_outputs(outputs: Iterable[tuple[str, str | os.PathLike[str]]],
                                  "own file")
         folder = resolved.parent
         if not folder.is_dir():
-            raise InputError(f"{what} {path}: folder {folder} does not exist")
-        if not os.access(folder, os.W_OK | os.X_OK):
+            base = _existing_ancestor(folder)
+            if base.exists() and not base.is_dir():
+                raise InputError(f"{what} {path}: folder {folder} cannot be made: {base} is "
+                                 "a file")
+            if not make_folders:
+                raise InputError(f"{what} {path}: folder {folder} does not exist")
+            if not _writable(base):
+                raise InputError(f"{what} {path}: folder {folder} cannot be made: {base} is "
+                                 "not writable")
+            continue
+        if not _writable(folder):
             raise InputError(f"{what} {path}: folder {folder} is not writable")
-        if path.exists() and not os.access(path, os.W_OK):
+        if path.exists() and not _writable(path):
             raise InputError(f"{what} {path}: file is not writable")
     return [path for _, path in named]
+
+
+def check_output_folder(what: str, path: str | os.PathLike[str],
+                        inputs: Iterable[str | os.PathLike[str] | None] = ()) -> Path:
+    """Refuse an output *folder* that cannot be written, before the work starts.
+
+    Args:
+        what: the flag naming the folder in the message (``--out``).
+        path: the folder; it may not exist yet (then its nearest existing parent must be a
+            writable folder; nothing is created here).
+        inputs: files or folders the command reads; the output must not be one of them.
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
+
+    Raises:
+        InputError: ``path`` is a file, is an input, or cannot be written or created.
+    """
+    folder = Path(path)
+    if folder.exists() and not folder.is_dir():
+        raise InputError(f"{what} {folder}: is a file, not a folder")
+    for source in (Path(p) for p in inputs if p):
+        if folder.resolve() == source.resolve() or _same_file(folder, source):
+            raise InputError(f"{what} {folder}: is also an input; give another folder")
+    base = _existing_ancestor(folder.resolve())
+    if not base.is_dir():
+        raise InputError(f"{what} {folder}: cannot be made: {base} is a file")
+    if not _writable(base):
+        where = "folder is" if base == folder.resolve() else f"cannot be made: {base} is"
+        raise InputError(f"{what} {folder}: {where} not writable")
+    return folder
 
 
 @contextlib.contextmanager
@@ -75,7 +143,8 @@ def atomic_output(path: str | os.PathLike[str], mode: str = "w", **open_args: An
     """Open a temporary file beside ``path``; on success rename it over ``path``.
 
     Args:
-        path: the file to (re)place; a symlink is followed, so the link is kept.
+        path: the file to (re)place; a symlink is followed, so the link is kept. A missing
+            folder is made.
         mode: ``"w"`` (text) or ``"wb"``.
         **open_args: passed to :func:`open` (``newline``, ``encoding``, ``buffering``).
 
@@ -86,6 +155,7 @@ def atomic_output(path: str | os.PathLike[str], mode: str = "w", **open_args: An
     target = Path(os.path.realpath(path))
     tmp = target.with_name(f".{target.name}.{secrets.token_hex(4)}.tmp")
     try:
+        target.parent.mkdir(parents=True, exist_ok=True)
         # 0o666 minus the umask, as an ordinary new file gets (mkstemp would make it 0600)
         fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     except OSError as exc:

@@ -7,11 +7,15 @@ dry run) reads the same profile, so a head simulated from it behaves like the on
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
 from headsync.core.joints import JOINT_ORDER, SERVO_MODELS
 from headsync.core.settings import field, from_dict, load_toml
+
+# A servo's shaft reaches -pi..pi rad from its centre (ticks 0..4095 of one turn).
+SERVO_RANGE_RAD = math.pi
 
 
 @dataclass(frozen=True)
@@ -31,14 +35,29 @@ class JointProfile:
     i_gain: int = field(0, range=(0, 16383))
     d_gain: int = field(0, range=(0, 16383))
     neutral_rad: float = field(0.0, range=(-3.1416, 3.1416))
+    lag_ms: float = field(0.0, range=(0.0, 500.0),
+                          doc="how long the joint takes to follow a target (write -> arrival), "
+                              "ms; 0 = unknown; measured by `headsync calibrate --lag`")
 
     def __post_init__(self) -> None:
+        if not math.isfinite(self.lag_ms):
+            raise ValueError(f"lag_ms {self.lag_ms} must be finite")
         if not self.min_rad < self.max_rad:
             raise ValueError(f"joint limits inverted: min_rad {self.min_rad} >= "
                              f"max_rad {self.max_rad}")
         if not self.min_rad <= self.neutral_rad <= self.max_rad:
             raise ValueError(f"neutral_rad {self.neutral_rad} outside "
                              f"[{self.min_rad}, {self.max_rad}]")
+        # The servo turns its shaft to zero_offset_rad + direction * joint angle, and reaches
+        # only -pi..pi from its centre (ticks 0..4095): both limits must map inside that.
+        for key in ("min_rad", "max_rad"):
+            limit = getattr(self, key)
+            shaft = self.zero_offset_rad + self.direction * limit
+            if not -SERVO_RANGE_RAD <= shaft <= SERVO_RANGE_RAD:
+                raise ValueError(
+                    f"zero_offset_rad {self.zero_offset_rad} + direction {self.direction} * "
+                    f"{key} {limit} = servo angle {shaft:.4f} rad, outside the servo's "
+                    f"physical range -pi..pi; reduce {key} or zero_offset_rad")
 
 
 @dataclass(frozen=True)
@@ -57,6 +76,9 @@ class RobotProfile:
     hardware_error_policy: str = field("stop", choices=("stop", "reboot"))
     cooldown_s: float = field(5.0, range=(0.0, 600.0))
     shutdown: str = field("torque_off", choices=("torque_off", "hold"))
+    shutdown_timeout_s: float = field(3.0, range=(0.1, 60.0),
+                                      doc="retry the safe state until every servo confirms it "
+                                          "or this passes")
     joints: dict[str, JointProfile] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -74,6 +96,10 @@ class RobotProfile:
     def joint(self, name: str) -> JointProfile:
         """The profile of joint ``name`` (one of ``JOINT_ORDER``)."""
         return self.joints[name]
+
+    def lags_ms(self) -> tuple[float, ...]:
+        """Each joint's ``lag_ms`` in ``JOINT_ORDER`` (0 where unknown)."""
+        return tuple(self.joints[n].lag_ms for n in JOINT_ORDER)
 
 
 def load_profile(path: str | Path) -> RobotProfile:

@@ -23,6 +23,7 @@ import re
 import shutil
 import time
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -110,10 +111,13 @@ _KEY = re.compile(r"^(?P<indent>\s*)(?P<key>[A-Za-z_]+)(?P<eq>\s*=\s*)(?P<value>
                   r"(?P<rest>\s*(#.*)?)$")
 
 
-def render_profile(text: str, values: dict[str, JointCalibration]) -> str:
+def render_profile(text: str, values: Mapping[str, object],
+                   keys: tuple[str, ...] = CALIBRATED_KEYS) -> str:
     """``text`` with the calibrated keys of each ``[joints.X]`` table replaced (or added).
 
-    Everything else, comments included, is kept byte for byte.
+    ``keys`` are the attributes of each value written (default: the limits and offsets;
+    ``("lag_ms",)`` for ``headsync calibrate --lag``). Everything else, comments included,
+    is kept byte for byte.
     """
     lines = text.splitlines(keepends=True)
     out: list[str] = []
@@ -131,7 +135,7 @@ def render_profile(text: str, values: dict[str, JointCalibration]) -> str:
         if _ANY_SECTION.match(line):
             section = None
         k = _KEY.match(line.rstrip("\r\n")) if section in values else None
-        if k and section is not None and k.group("key") in CALIBRATED_KEYS:
+        if k and section is not None and k.group("key") in keys:
             key = k.group("key")
             seen[section].add(key)
             value = getattr(values[section], key)
@@ -145,13 +149,13 @@ def render_profile(text: str, values: dict[str, JointCalibration]) -> str:
     for name in sorted(header_at, key=header_at.__getitem__, reverse=True):
         if name not in values:
             continue
-        extra = [f"{key} = {getattr(values[name], key)!r}\n" for key in CALIBRATED_KEYS
+        extra = [f"{key} = {getattr(values[name], key)!r}\n" for key in keys
                  if key not in seen[name]]
         out[header_at[name]:header_at[name]] = extra
     text_out = "".join(out)
     for name in missing_tables:
         text_out += f"\n[joints.{name}]\n" + "".join(
-            f"{key} = {getattr(values[name], key)!r}\n" for key in CALIBRATED_KEYS)
+            f"{key} = {getattr(values[name], key)!r}\n" for key in keys)
     return text_out
 
 
@@ -198,8 +202,9 @@ def resolve_destination(dest: str | Path) -> Path:
     return target
 
 
-def write_profile(path: str | Path, values: dict[str, JointCalibration],
-                  dest: str | Path | None = None) -> Path | None:
+def write_profile(path: str | Path, values: Mapping[str, object],
+                  dest: str | Path | None = None,
+                  keys: tuple[str, ...] = CALIBRATED_KEYS) -> Path | None:
     """Write the profile at ``path`` with ``values`` to ``dest``: validated, atomic, backed up.
 
     The new text is checked by loading it as a profile before anything is written. If
@@ -212,6 +217,7 @@ def write_profile(path: str | Path, values: dict[str, JointCalibration],
         path: The profile calibrated (read only, unless it is also ``dest``).
         values: The calibrated values per joint.
         dest: Where to write; default ``path`` itself.
+        keys: The attributes of each value written (see :func:`render_profile`).
 
     Returns:
         The backup's path, or None when the destination did not exist.
@@ -222,7 +228,7 @@ def write_profile(path: str | Path, values: dict[str, JointCalibration],
     """
     path = Path(path)
     target = resolve_destination(path if dest is None else dest)
-    new_text = render_profile(path.read_text(), values)
+    new_text = render_profile(path.read_text(), values, keys)
     try:
         from_dict(RobotProfile, tomllib.loads(new_text), str(path))
     except tomllib.TOMLDecodeError as exc:

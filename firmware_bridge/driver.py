@@ -20,7 +20,9 @@ Implements :class:`headsync.core.head.HeadDriver` on the unmodified ``dynamixel_
 
 :meth:`DynamixelHead.stop`: a ramp to neutral (a no-op when the runtime already ramped out;
 skipped in the safe state), bus watchdog cleared, then torque off or hold
-(``profile.shutdown``), port closed.
+(``profile.shutdown``), re-sent until every servo reads it back or
+``profile.shutdown_timeout_s`` passes (:mod:`headsync.firmware_bridge.shutdown`), port closed;
+:attr:`DynamixelHead.shutdown_report` says the outcome per servo.
 
 Joint angles and servo ticks convert as :mod:`headsync.firmware_bridge.head_joints` says.
 """
@@ -41,6 +43,7 @@ from headsync.firmware_bridge.bus import BusError, DynamixelBus, SyncWriter
 from headsync.firmware_bridge.goal_writer import GoalWriter
 from headsync.firmware_bridge.head_joints import Joint, joints_of, state_block
 from headsync.firmware_bridge.monitor import HardwareEvent, HeadFault, HeadMonitor
+from headsync.firmware_bridge.shutdown import ShutdownReport
 from headsync.firmware_bridge.startup import HeadStartup
 
 __all__ = ["DynamixelHead", "HardwareEvent", "HeadFault", "Joint", "joints_of", "state_block"]
@@ -76,6 +79,8 @@ class DynamixelHead:
                                    self.startup)
         self._started = False
         self._stopped = False
+        # The outcome of the last safe-state sequence (stop, or a failed start), per servo.
+        self.shutdown_report: ShutdownReport | None = None
 
     # --- context manager ------------------------------------------------------------------
 
@@ -157,10 +162,12 @@ class DynamixelHead:
             pose = self.startup.enable_torque()
             self.writer.open()
         except BusError as exc:
-            self.startup.abort()
-            raise RuntimeFailure(f"{exc} (torque left off)") from exc
+            self.shutdown_report = self.startup.abort()
+            if not self.shutdown_report.safe:
+                raise RuntimeFailure(f"{exc}; {self.shutdown_report.message()}") from exc
+            raise RuntimeFailure(f"{exc} (torque off, confirmed on every servo)") from exc
         except BaseException:
-            self.startup.abort()
+            self.shutdown_report = self.startup.abort()
             raise
         now = time.monotonic()
         self.writer.reset(pose, now)
@@ -255,10 +262,24 @@ class DynamixelHead:
                 log.error("ramp to neutral on stop failed: %s", exc)
         self._stopped = True
         self.monitor.stop()
-        if not self.bus.is_open:
-            return
+        if not self._started and not self.bus.is_open:
+            return  # never connected, or a failed start (its abort released the servos)
         try:
-            self.startup.release()
+            # Also when the port has failed: release() reopens it, the head may still be
+            # under torque.
+            self.shutdown_report = self.startup.release()
+        except Exception:  # never raise on the way out; the report stays None = unknown
+            log.exception("safe-state sequence failed")
         finally:
             self.monitor.sync_stats()
             self.bus.close()
+
+    @property
+    def shutdown_safe(self) -> bool | None:
+        """Whether every servo confirmed its safe state at the last stop (None: not stopped,
+        or the sequence itself failed)."""
+        return None if self.shutdown_report is None else self.shutdown_report.safe
+
+    def shutdown_outcome(self) -> dict[str, str] | None:
+        """``{joint: outcome}`` of the last safe-state sequence, for the run summary."""
+        return None if self.shutdown_report is None else self.shutdown_report.as_dict()

@@ -21,6 +21,7 @@ from headsync.core.errors import RuntimeFailure
 from headsync.firmware_bridge import tables
 from headsync.firmware_bridge.bus import PORT_ERRORS, BusError, DynamixelBus
 from headsync.firmware_bridge.head_joints import Joint
+from headsync.firmware_bridge.shutdown import ShutdownReport, bring_to_safe_state
 from headsync.firmware_bridge.tables import HardwareError, Reg
 
 log = logging.getLogger(__name__)
@@ -218,10 +219,15 @@ class HeadStartup:
         except (BusError, *PORT_ERRORS) as exc:
             log.error("could not send torque off%s: %s", context, exc)
 
-    def abort(self) -> None:
-        """Start-up failed part-way: make sure no servo is left under torque, close the port."""
-        self.broadcast_torque_off(" after a failed start")
+    def abort(self) -> ShutdownReport:
+        """Start-up failed part-way: torque off on every servo, read back until each confirms
+        it or ``profile.shutdown_timeout_s`` passes (whatever ``profile.shutdown`` says: the
+        head never reached a pose to hold); close the port and return the outcome."""
+        report = bring_to_safe_state(self.bus, self.joints, "torque_off",
+                                     self.profile.shutdown_timeout_s)
+        _log_report(report, "after a failed start")
         self.bus.close()
+        return report
 
     def reboot_and_wait(self, j: Joint) -> None:
         """Reboot the servo of joint ``j`` and wait until it answers a ping again.
@@ -247,27 +253,30 @@ class HeadStartup:
 
     # --- shutdown -------------------------------------------------------------------------
 
-    def release(self) -> None:
-        """Clear the bus watchdog, then torque off or hold (``profile.shutdown``).
+    def release(self) -> ShutdownReport:
+        """Bus watchdog cleared, then torque off or hold (``profile.shutdown``), re-sent until
+        every servo reads it back or ``profile.shutdown_timeout_s`` passes
+        (:func:`~headsync.firmware_bridge.shutdown.bring_to_safe_state`).
 
-        Never raises on a bus failure: it runs on the way out of errors. Each failure is
-        logged, and a torque off that is not acknowledged is repeated as a broadcast.
+        Never raises on a bus failure: it runs on the way out of errors. Every servo not
+        confirmed safe is logged by name; the returned report says the outcome of each.
         """
-        for j in self.joints:
-            try:
-                self.bus.write(j.dxl_id, j.reg(Reg.BUS_WATCHDOG), 0)
-            except BusError as exc:
-                log.error("servo %s: could not clear the bus watchdog: %s", j.label, exc)
-        if self.profile.shutdown == "torque_off":
-            for j in self.joints:
-                try:
-                    self.bus.write(j.dxl_id, j.reg(Reg.TORQUE_ENABLE), 0)
-                except BusError as exc:
-                    log.error("servo %s: torque off failed: %s; sending a broadcast",
-                              j.label, exc)
-                    try:
-                        self.bus.broadcast_write(j.reg(Reg.TORQUE_ENABLE), 0)
-                    except (BusError, *PORT_ERRORS):
-                        log.exception("broadcast torque off failed")
-        else:
-            log.info("shutdown 'hold': torque stays on at the last goal")
+        report = bring_to_safe_state(self.bus, self.joints, self.profile.shutdown,
+                                     self.profile.shutdown_timeout_s)
+        _log_report(report, "at shutdown")
+        return report
+
+
+def _log_report(report: ShutdownReport, when: str) -> None:
+    """One line per servo not confirmed, and one naming those that may still have torque."""
+    for s in report.servos:
+        if not s.confirmed:
+            log.error("servo %s %s: %s", s.label, when, s.describe())
+    if not report.safe:
+        log.error("%s", report.message())
+    elif report.policy == "torque_off":
+        log.info("shutdown: torque off confirmed on every servo (%d attempt%s)", report.rounds,
+                 "" if report.rounds == 1 else "s")
+    else:
+        log.info("shutdown 'hold': torque stays on at the last goal (%s)",
+                 ", ".join(f"{k} {v}" for k, v in report.as_dict().items()))

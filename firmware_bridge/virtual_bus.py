@@ -35,6 +35,7 @@ import contextlib
 import fcntl
 import gc
 import logging
+import math
 import os
 import random
 import select
@@ -139,6 +140,7 @@ class VirtualBus:
         self.emulator = Emulator(profile, self.physics, reboot_s=reboot_s,
                                  overload_s=overload_s)
         self.link = Path(link) if link is not None else None
+        self._link_lock = -1             # fd of the flock held on the link's lock file
         self.timed = timed
         self.honour_host_baud = honour_host_baud
         self.tick_s = tick_s
@@ -182,18 +184,23 @@ class VirtualBus:
         """Open the pty (and link) and start serving; returns the port path."""
         if self._running:
             return self.port_path
+        if self.link is not None:
+            self._claim_link(self.link)
         self._master, self._slave = os.openpty()
         # Raw, no echo, before any host opens it: bytes must pass through untouched.
         tty.setraw(self._slave)
         os.set_blocking(self._master, False)
         self.port_path = os.ttyname(self._slave)
         if self.link is not None:
-            if self.link.is_symlink():
-                self.link.unlink()
-            elif self.link.exists():
+            try:
+                if self.link.is_symlink():
+                    self.link.unlink()   # stale: its emulator is gone (we hold the lock)
+                self.link.symlink_to(self.port_path)
+            except OSError as exc:
                 self._close_fds()
-                raise InputError(f"--link {self.link}: exists and is not a symlink")
-            self.link.symlink_to(self.port_path)
+                self._release_link()
+                raise InputError(f"--link {self.link}: cannot create the link: "
+                                 f"{exc.strerror}") from None
         self._wake_r, self._wake_w = os.pipe()
         self._t0 = time.monotonic()
         self._running = True
@@ -224,11 +231,63 @@ class VirtualBus:
         for fd in (self._wake_r, self._wake_w):
             with contextlib.suppress(OSError):
                 os.close(fd)
-        if self.link is not None and self.link.is_symlink():
-            self.link.unlink()
+        self._unlink_own_link()
+        self._release_link()
         _restore_switch_interval(self.switch_interval_s)
         if self.freeze_gc:
             gc.unfreeze()
+
+    def _claim_link(self, link: Path) -> None:
+        """Take the link for this bus, or refuse it if another live emulator serves on it.
+
+        The link's owner holds a ``flock`` on ``LINK.lock`` beside it (with its PID written
+        in it) for as long as it serves: a second emulator on the same link would otherwise
+        re-point it under the first one's host and delete it on exit. A lock file nobody
+        holds is left by an emulator that was killed; its link is stale and taken over.
+
+        Raises:
+            InputError: the folder is missing, the path is not a symlink, or the link is in
+                use (the message names the link and the holder's PID).
+        """
+        if not link.parent.is_dir():
+            raise InputError(f"--link {link}: folder {link.parent} does not exist")
+        if link.exists() and not link.is_symlink():
+            raise InputError(f"--link {link}: exists and is not a symlink")
+        lock_path = _lock_path(link)
+        try:
+            fd = os.open(lock_path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        except OSError as exc:
+            raise InputError(f"--link {link}: cannot create {lock_path}: {exc.strerror}"
+                             ) from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip()
+            os.close(fd)
+            who = f"emulator process {holder}" if holder.isdigit() else "another emulator"
+            raise InputError(f"--link {link}: in use by {who}; stop it or choose another "
+                             "path") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self._link_lock = fd
+
+    def _release_link(self) -> None:
+        """Remove the lock file and drop its lock (only the owner of the link does this)."""
+        if self._link_lock < 0 or self.link is None:
+            return
+        with contextlib.suppress(OSError):
+            _lock_path(self.link).unlink()
+        with contextlib.suppress(OSError):
+            os.close(self._link_lock)
+        self._link_lock = -1
+
+    def _unlink_own_link(self) -> None:
+        """Remove the link if it still points at this bus's pty (never someone else's)."""
+        if self.link is None or self._link_lock < 0:
+            return
+        with contextlib.suppress(OSError):
+            if os.readlink(self.link) == self.port_path:
+                self.link.unlink()
 
     def _close_fds(self) -> None:
         for fd in (self._master, self._slave):
@@ -414,8 +473,7 @@ class VirtualBus:
             if self._closed_port:
                 log.info("virtual bus: port closed by fault injection")
                 self._close_fds()
-                if self.link is not None and self.link.is_symlink():
-                    self.link.unlink()
+                self._unlink_own_link()
                 with self._cond:
                     self._cond.notify_all()
                 # Keep the firmware running (watchdogs!) with nobody able to talk to it.
@@ -541,6 +599,11 @@ class VirtualBus:
             self.stats.corrupted += n_corrupt
 
 
+def _lock_path(link: Path) -> Path:
+    """The lock file that marks ``link`` as served by a live emulator."""
+    return link.with_name(link.name + ".lock")
+
+
 def _inst_name(pk: Packet) -> str:
     from headsync.firmware_bridge.protocol import Instruction
 
@@ -552,7 +615,7 @@ def _inst_name(pk: Packet) -> str:
 
 def _share(rate: float, what: str) -> float:
     rate = float(rate)
-    if not 0.0 <= rate <= 1.0:
+    if not 0.0 <= rate <= 1.0:  # also refuses NaN
         raise InputError(f"{what} rate {rate} must be within 0..1")
     return rate
 
@@ -608,7 +671,8 @@ def _restore_switch_interval(value: float | None) -> None:
 # --- fault specs for the command line ------------------------------------------------------
 
 FAULT_HELP = """\
-fault specs (repeatable), each optionally '@T' = T seconds after start:
+fault specs (repeatable), each optionally '@T' = T seconds after start; drop, corrupt and
+delay also take '+D' = for D seconds only (e.g. drop=0.5@2+0.4):
   drop=0.05           drop 5 % of status packets
   corrupt=0.02        break the CRC of 2 % of status packets
   delay=0.004         add 4 ms before every status packet
@@ -626,18 +690,60 @@ def apply_fault_spec(bus: VirtualBus, spec: str) -> None:
     Raises:
         InputError: the spec is malformed; the message quotes it.
     """
-    text, _, at = spec.partition("@")
-    name, _, value = text.partition("=")
-    name = name.strip().lower()
-    try:
-        delay = float(at) if at else 0.0
-        action = _fault_action(bus, name, value.strip())
-    except (ValueError, KeyError) as exc:
-        raise InputError(f"--fault {spec!r}: {exc} (see headsync emulate --help)") from exc
+    delay, action, end, name = _parse_fault_spec(bus, spec)
     if delay > 0:
         bus.schedule(delay, action, spec)
     else:
         action()
+    if end is not None:
+        bus.schedule(end, lambda: _UNDO[name](bus), f"end of {spec}")
+
+
+def check_fault_spec(bus: VirtualBus, spec: str) -> None:
+    """Validate one ``--fault`` spec without applying it (before the bus starts serving).
+
+    Raises:
+        InputError: the spec is malformed or out of range; the message quotes it.
+    """
+    _parse_fault_spec(bus, spec)
+
+
+def _parse_fault_spec(bus: VirtualBus, spec: str
+                      ) -> tuple[float, Callable[[], None], float | None, str]:
+    """``(start delay, action, end time or None, fault name)`` of one spec."""
+    text, _, when = spec.partition("@")
+    at, plus, lasting = when.partition("+")
+    if not when:
+        text, plus, lasting = text.partition("+")
+    name, _, value = text.partition("=")
+    name = name.strip().lower()
+    try:
+        delay = _seconds(at, "time after start '@T'") if at.strip() else 0.0
+        action = _fault_action(bus, name, value.strip())
+        end = None
+        if plus:
+            if name not in _UNDO:
+                raise ValueError(f"'+D' applies to {', '.join(_UNDO)} only")
+            end = delay + _seconds(lasting, "duration '+D'")
+    except (InputError, ValueError, KeyError) as exc:
+        raise InputError(f"--fault {spec!r}: {exc} (see headsync emulate --help)") from None
+    return delay, action, end, name
+
+
+# How a '+D' fault ends: its share or delay back to 0.
+_UNDO: dict[str, Callable[[VirtualBus], None]] = {
+    "drop": lambda bus: bus.drop_status(0.0),
+    "corrupt": lambda bus: bus.corrupt_crc(0.0),
+    "delay": lambda bus: bus.delay_replies(0.0),
+}
+
+
+def _seconds(text: str, what: str) -> float:
+    """A time in seconds from a fault spec: finite and not negative."""
+    value = float(text)
+    if not math.isfinite(value) or value < 0:
+        raise ValueError(f"{what} {text.strip()} must be a time >= 0 seconds")
+    return value
 
 
 def _fault_action(bus: VirtualBus, name: str, value: str) -> Callable[[], None]:
@@ -648,10 +754,10 @@ def _fault_action(bus: VirtualBus, name: str, value: str) -> Callable[[], None]:
         rate = _share(float(value), "corrupt")
         return lambda: bus.corrupt_crc(rate)
     if name == "delay":
-        seconds = float(value)
+        seconds = _seconds(value, "delay")
         return lambda: bus.delay_replies(seconds)
     if name in ("silent", "deaf"):
-        seconds = float(value)
+        seconds = _seconds(value, name)
         return lambda: bus.go_silent(seconds, deaf=name == "deaf")
     if name == "close":
         return bus.close_port

@@ -29,6 +29,7 @@ import numpy as np
 from headsync.core.errors import InputError, RuntimeFailure
 from headsync.core.head import JOINT_ORDER
 from headsync.core.rates import FRAME_RATE_HZ, SAMPLE_RATE_HZ
+from headsync.core.servo_lag import lead_ticks, shift_early
 from headsync.sim.analysis import joint_speed, tracking_report
 
 if TYPE_CHECKING:
@@ -40,6 +41,7 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 DEFAULT_FPS = 50          # divides the 100 Hz control rate: every video frame is a tick
 SPARC_WINDOW_S = 5.0      # SPARC is compared on equal segments, not over long motion
+MAX_VIDEO_SIDE = 4096    # pixels per head and side: the offscreen renderer's limit (sim/render.py)
 
 
 @dataclass
@@ -57,6 +59,11 @@ class HeadRun:
         presentation_delay_ms: capture -> target write in a live run (look-ahead + one audio
             block + the runtime's margin), or None (motion input).
         writes: targets written; rejected: targets the driver had to clamp or refuse.
+        presented: (n, 3) the targets at their presentation times (row k: the pose the head
+            should be at on tick k); ``targets`` are these with each joint written its
+            servo lead early (``lead_ticks``, the profile's ``lag_ms`` rounded to ticks), as
+            ``controller.runtime.Runtime`` writes them. None = no lead (same as targets).
+        lead_ticks: (3,) ticks each joint was written early.
     """
 
     label: str
@@ -69,6 +76,8 @@ class HeadRun:
     presentation_delay_ms: float | None = None
     writes: int = 0
     rejected: int = 0
+    presented: np.ndarray | None = None
+    lead_ticks: np.ndarray = field(default_factory=lambda: np.zeros(3, dtype=int))
 
 
 @dataclass
@@ -141,14 +150,24 @@ def simulate(targets: np.ndarray, profile: RobotProfile, config: PipelineConfig
 
 def run_head(label: str, source: dict, profile: RobotProfile, config: PipelineConfig
              ) -> HeadRun:
-    """Simulate one head from the output of :func:`targets_from_audio` / ``_motion``."""
-    positions, writes, rejected = simulate(source["targets"], profile, config)
-    return HeadRun(label=label, targets=np.asarray(source["targets"], dtype=float),
+    """Simulate one head from the output of :func:`targets_from_audio` / ``_motion``.
+
+    Each joint is written its servo lead early (the profile's ``lag_ms``, as the runtime
+    does it), so the head arrives at each target at its presentation time.
+    """
+    presented = np.asarray(source["targets"], dtype=float)
+    lead = lead_ticks(profile.lags_ms(), config.runtime.control_rate_hz)
+    commands = shift_early(presented, lead) if len(presented) else presented
+    positions, writes, rejected = simulate(commands, profile, config)
+    delay = source.get("presentation_delay_ms")
+    if delay is not None:  # the runtime adds the longest lead to its presentation delay
+        delay = float(delay) + 1000.0 * int(lead.max()) / config.runtime.control_rate_hz
+    return HeadRun(label=label, targets=commands,
                    positions=positions, filtered=np.asarray(source["filtered"], dtype=float),
                    speaking=source["speaking"], lookahead_ms=source["lookahead_ms"],
                    lookahead_breakdown=dict(source["lookahead_breakdown"]),
-                   presentation_delay_ms=source.get("presentation_delay_ms"),
-                   writes=writes, rejected=rejected)
+                   presentation_delay_ms=delay, writes=writes, rejected=rejected,
+                   presented=presented, lead_ticks=lead)
 
 
 # --- metrics -------------------------------------------------------------------------------
@@ -176,25 +195,38 @@ def head_metrics(run: HeadRun, profile: RobotProfile, fs: float = FRAME_RATE_HZ)
     lower = np.array([profile.joint(n).min_rad for n in JOINT_ORDER])
     upper = np.array([profile.joint(n).max_rad for n in JOINT_ORDER])
     tracking = tracking_report(run.targets, run.positions, fs, lower, upper)
+    presented = run.targets if run.presented is None else run.presented
+    head = tracking_report(presented, run.positions, fs)
     sim_speed = joint_speed(run.positions, fs)
     cmd_speed = joint_speed(run.targets, fs)
     joints = {}
     for j, name in enumerate(JOINT_ORDER):
         joints[name] = dict(tracking[name])
+        # behind the pose it should show at each instant (its written command is lead early)
+        joints[name]["head_lag_ms"] = head[name]["lag_ms"]
+        joints[name]["head_rms_error_deg"] = head[name]["rms_error_deg"]
+        joints[name]["lead_ms"] = 1000.0 * int(run.lead_ticks[j]) / fs
         joints[name]["sparc_simulated"] = windowed_sparc(sim_speed[:, j], fs)
         joints[name]["sparc_commanded"] = windowed_sparc(cmd_speed[:, j], fs)
     head_speed = angular_speed(joints_to_rotvec(run.positions), fs)
     lag_ms = float(np.mean([joints[n]["lag_ms"] for n in JOINT_ORDER]))
-    latency: dict[str, Any] = {"bus_delay_ms": 1000.0 / FRAME_RATE_HZ, "servo_lag_ms": lag_ms}
+    head_lag_ms = float(np.mean([joints[n]["head_lag_ms"] for n in JOINT_ORDER]))
+    lead_max_ms = 1000.0 * int(np.max(run.lead_ticks)) / fs
+    latency: dict[str, Any] = {"bus_delay_ms": 1000.0 / FRAME_RATE_HZ, "servo_lag_ms": lag_ms,
+                               "servo_lead_ms": lead_max_ms, "head_lag_ms": head_lag_ms}
     if run.lookahead_ms is not None:
         latency["pipeline_lookahead_ms"] = float(run.lookahead_ms)
         latency["stages_ms"] = run.lookahead_breakdown
         delay = run.presentation_delay_ms if run.presentation_delay_ms is not None \
             else float(run.lookahead_ms)
+        # Live run (controller.runtime): frame i is shown (and, with --play-audio, heard) one
+        # presentation delay after its audio was captured; the joints are written their lead
+        # before that (command delay); the head is there head_lag_ms (measured here, behind
+        # the presentation timeline) after it (tests/system/test_sim_latency.py).
         latency["presentation_delay_ms"] = float(delay)
-        # live microphone: the target is written one presentation delay after the audio was
-        # captured, and the head follows it one servo lag later (tests/system/test_sim_latency.py)
-        latency["speech_to_motion_ms"] = float(delay) + lag_ms
+        latency["audio_delay_ms"] = float(delay)
+        latency["command_delay_ms"] = float(delay) - lead_max_ms
+        latency["speech_to_motion_ms"] = float(delay) + head_lag_ms
     out = {"label": run.label, "frames": len(run.targets),
            "duration_s": len(run.targets) / fs,
            "sparc_angular_speed": windowed_sparc(head_speed, fs),
@@ -208,26 +240,30 @@ def head_metrics(run: HeadRun, profile: RobotProfile, fs: float = FRAME_RATE_HZ)
 
 def format_table(metrics: dict) -> str:
     """The metrics as a markdown table (one row per head and joint) plus latency lines."""
-    lines = ["| head | joint | SPARC sim | SPARC cmd | RMS err (deg) | max err (deg) | lag (ms) |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| head | joint | SPARC sim | SPARC cmd | RMS err (deg) | max err (deg) | lag (ms) "
+             "| head lag (ms) |",
+             "|---|---|---|---|---|---|---|---|"]
     for head in metrics["heads"]:
         for name in JOINT_ORDER:
             j = head["joints"][name]
             lines.append(f"| {head['label']} | {name} | {j['sparc_simulated']:.3f} | "
                          f"{j['sparc_commanded']:.3f} | {j['rms_error_deg']:.2f} | "
-                         f"{j['max_error_deg']:.2f} | {j['lag_ms']:.1f} |")
+                         f"{j['max_error_deg']:.2f} | {j['lag_ms']:.1f} | "
+                         f"{j['head_lag_ms']:+.1f} |")
     lines.append("")
     for head in metrics["heads"]:
         lat = head["latency"]
         text = (f"- {head['label']}: SPARC of head angular speed "
                 f"{head['sparc_angular_speed']:.3f} (mean over {SPARC_WINDOW_S:g} s windows); "
                 f"servo lag {lat['servo_lag_ms']:.1f} ms incl. {lat['bus_delay_ms']:.0f} ms "
-                f"bus delay")
+                f"bus delay, written up to {lat['servo_lead_ms']:.0f} ms early: head "
+                f"{lat['head_lag_ms']:+.1f} ms off its presentation time")
         if "pipeline_lookahead_ms" in lat:
             stages = ", ".join(f"{k} {v:.0f}" for k, v in lat["stages_ms"].items())
             text += (f"; pipeline look-ahead {lat['pipeline_lookahead_ms']:.0f} ms ({stages}), "
-                     f"written {lat['presentation_delay_ms']:.0f} ms after capture; "
-                     f"speech to motion {lat['speech_to_motion_ms']:.0f} ms")
+                     f"written {lat['command_delay_ms']:.0f} ms after capture, sound "
+                     f"(--play-audio) {lat['audio_delay_ms']:.1f} ms; "
+                     f"speech to motion {lat['speech_to_motion_ms']:.1f} ms")
         if head["driver"]["rejected_targets"]:
             text += f"; {head['driver']['rejected_targets']} targets clamped by the driver"
         lines.append(text)
@@ -271,7 +307,8 @@ def write_plot(path: Path, runs: list[HeadRun], audio: np.ndarray | None,
         for i, run in enumerate(runs):
             t = np.arange(len(run.targets)) / fs
             c = colours[i % len(colours)]
-            ax.plot(t, np.degrees(run.targets[:, j]), "--", lw=0.9, color=c, alpha=0.8)
+            shown = run.targets if run.presented is None else run.presented
+            ax.plot(t, np.degrees(shown[:, j]), "--", lw=0.9, color=c, alpha=0.8)
             ax.plot(t, np.degrees(run.positions[:, j]), "-", lw=1.1, color=c,
                     label=run.label if j == 0 else None)
         ax.set_ylabel(f"{name} (deg)")
@@ -378,6 +415,9 @@ def playback(input_path: str | Path, config: PipelineConfig, profile: RobotProfi
     if video and (width % 16 or height % 16 or width < 64 or height < 64):
         raise InputError(f"--width {width} --height {height}: both must be multiples of 16 "
                          "and at least 64 (H.264 macro blocks)")
+    if video and (width > MAX_VIDEO_SIDE or height > MAX_VIDEO_SIDE):
+        raise InputError(f"--width {width} --height {height}: at most {MAX_VIDEO_SIDE} pixels "
+                         "each (the renderer's limit)")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
@@ -403,6 +443,10 @@ def playback(input_path: str | Path, config: PipelineConfig, profile: RobotProfi
             runs.append(run_head(name or "recorded", source, profile, config))
         duration = len(motion) / FRAME_RATE_HZ
     timings["pipeline_and_physics_s"] = time.perf_counter() - t0
+    if any(len(r.targets) < 2 for r in runs):
+        raise InputError(f"{path}: {duration * 1000:.0f} ms of input gives "
+                         f"{min(len(r.targets) for r in runs)} motion frame(s); sim needs at "
+                         f"least two ({2000 / FRAME_RATE_HZ:.0f} ms or more of speech)")
 
     metrics = {"input": str(path), "mode": mode or config.mode, "profile": profile.name,
                "servos": {n: profile.joint(n).model for n in JOINT_ORDER},

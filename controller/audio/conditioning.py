@@ -11,7 +11,8 @@
   only idles with no hint why is what a user would otherwise see.
 
 The stage is exactly streaming: ``process`` over any chunking gives the same samples as one
-call over the whole signal (up to float rounding).
+call over the whole signal (up to float rounding; bit for bit when every block but the last
+is a multiple of :func:`exact_block_samples` long, which ``headsync predict`` uses).
 """
 
 from __future__ import annotations
@@ -33,6 +34,24 @@ SILENCE_WARN_S = 5.0
 LOG_INTERVAL_S = 1.0
 
 
+def _chunk_length(pole: float) -> int:
+    """Samples per cumsum chunk of the one-pole recursion (``pole**-i`` stays below 4)."""
+    return max(1, int(math.log(4.0) / -math.log(pole)))
+
+
+def _one_pole(v: np.ndarray, pole: float, prev: float) -> np.ndarray:
+    """``y[n] = v[n] + pole * y[n-1]`` with ``y[-1] = prev``, chunk by chunk (see below)."""
+    n_chunk = _chunk_length(pole)
+    powers = pole ** np.arange(min(n_chunk, len(v)) + 1)
+    y = np.empty_like(v)
+    for start in range(0, len(v), n_chunk):
+        seg = v[start:start + n_chunk]
+        p = powers[:len(seg)]
+        y[start:start + len(seg)] = p * np.cumsum(seg / p) + powers[1:len(seg) + 1] * prev
+        prev = float(y[start + len(seg) - 1])
+    return y
+
+
 def dc_block_filter(x: np.ndarray, pole: float, z: float) -> tuple[np.ndarray, float]:
     """``lfilter([1, -1], [1, -pole], x, zi=[z])`` in numpy: (output, next state).
 
@@ -45,16 +64,32 @@ def dc_block_filter(x: np.ndarray, pole: float, z: float) -> tuple[np.ndarray, f
     v = np.empty_like(x)
     v[0] = x[0] + z
     np.subtract(x[1:], x[:-1], out=v[1:])
-    n_chunk = max(1, int(math.log(4.0) / -math.log(pole)))
-    powers = pole ** np.arange(min(n_chunk, len(x)) + 1)
-    y = np.empty_like(x)
-    prev = 0.0
-    for start in range(0, len(x), n_chunk):
-        seg = v[start:start + n_chunk]
-        p = powers[:len(seg)]
-        y[start:start + len(seg)] = p * np.cumsum(seg / p) + powers[1:len(seg) + 1] * prev
-        prev = float(y[start + len(seg) - 1])
+    y = _one_pole(v, pole, 0.0)
     return y, float(-x[-1] + pole * y[-1])
+
+
+def dc_block_continue(x: np.ndarray, pole: float, x_prev: float, y_prev: float
+                      ) -> tuple[np.ndarray, tuple[float, float]]:
+    """The DC blocker continued from the previous block's last input and output.
+
+    Computes what :func:`dc_block_filter` computes over the whole signal, and carries the
+    state as (last input, last output) so that blocks whose lengths are multiples of
+    :func:`exact_block_samples` give bit for bit the samples of one call over the whole
+    signal (other block lengths agree to float rounding).
+
+    Returns:
+        (output, (last input, last output)) to pass to the next block.
+    """
+    v = np.empty_like(x)
+    v[0] = x[0] - x_prev
+    np.subtract(x[1:], x[:-1], out=v[1:])
+    y = _one_pole(v, pole, y_prev)
+    return y, (float(x[-1]), float(y[-1]))
+
+
+def exact_block_samples(sample_rate: int = SAMPLE_RATE_HZ) -> int:
+    """Block length (samples) whose multiples the conditioner processes exactly as offline."""
+    return _chunk_length(math.exp(-2.0 * math.pi * DC_CUTOFF_HZ / sample_rate))
 
 
 class InputConditioner:
@@ -64,16 +99,21 @@ class InputConditioner:
         name: what the audio is (file name, device), used in log messages.
         dc_block: remove DC offset (on by default).
         sample_rate: sample rate of the blocks, Hz.
+        warn_silence: warn when the signal stays silent for ``SILENCE_WARN_S`` (a live
+            source); a batch reader of a file turns it off and calls
+            :meth:`warn_if_all_silent` at the end instead, as the offline :func:`condition`
+            warns only about a file silent throughout.
     """
 
     def __init__(self, name: str = "audio", dc_block: bool = True,
-                 sample_rate: int = SAMPLE_RATE_HZ) -> None:
+                 sample_rate: int = SAMPLE_RATE_HZ, warn_silence: bool = True) -> None:
         self.name = name
         self.dc_block = dc_block
+        self.warn_silence = warn_silence
         self.sample_rate = sample_rate
         # Pole for a -3 dB corner at DC_CUTOFF_HZ: R = exp(-2 pi fc / fs).
         self.pole = math.exp(-2.0 * math.pi * DC_CUTOFF_HZ / sample_rate)
-        self._zi: np.ndarray | None = None
+        self._dc_state: tuple[float, float] | None = None  # (last input, last output)
         self._silence_peak = 10.0 ** (SILENCE_DBFS / 20.0)
         self.nonfinite = 0
         self.clipped = 0
@@ -114,12 +154,11 @@ class InputConditioner:
                 x = np.clip(x, -1.0, 1.0)
         self._track_silence(peak, len(x))
         if self.dc_block:
-            if self._zi is None:
+            if self._dc_state is None:
                 # Start as if the signal had always been at its first value: a DC offset
                 # present from the start gives no step transient.
-                self._zi = np.array([-x[0]])
-            x, z = dc_block_filter(x, self.pole, float(self._zi[0]))
-            self._zi = np.array([z])
+                self._dc_state = (float(x[0]), 0.0)
+            x, self._dc_state = dc_block_continue(x, self.pole, *self._dc_state)
         self.samples += len(x)
         if self._pending_nonfinite or self._pending_clipped:
             self._maybe_log()
@@ -128,18 +167,27 @@ class InputConditioner:
     def _track_silence(self, peak: float, n: int) -> None:
         if peak < self._silence_peak:
             self.silent_samples += n
-            if not self._silence_warned and self.silent_samples >= SILENCE_WARN_S * \
-                    self.sample_rate:
-                self._silence_warned = True
-                log.warning("%s: no signal for %.0f s (peak below %.0f dBFS): muted microphone "
-                            "or silent file? The head idles until speech arrives.",
-                            self.name, SILENCE_WARN_S, SILENCE_DBFS)
+            if self.warn_silence and not self._silence_warned and \
+                    self.silent_samples >= SILENCE_WARN_S * self.sample_rate:
+                self._warn_silent()
         else:
             if self._silence_warned:
                 log.info("%s: signal is back after %.1f s of silence", self.name,
                          self.silent_samples / self.sample_rate)
             self.silent_samples = 0
             self._silence_warned = False
+
+    def _warn_silent(self) -> None:
+        self._silence_warned = True
+        log.warning("%s: no signal for %.0f s (peak below %.0f dBFS): muted microphone "
+                    "or silent file? The head idles until speech arrives.",
+                    self.name, SILENCE_WARN_S, SILENCE_DBFS)
+
+    def warn_if_all_silent(self) -> None:
+        """Warn (once) if every sample so far was silent and that lasted ``SILENCE_WARN_S``."""
+        if not self._silence_warned and self.samples and \
+                self.silent_samples >= max(self.samples, SILENCE_WARN_S * self.sample_rate):
+            self._warn_silent()
 
     def _maybe_log(self) -> None:
         now = time.monotonic()
@@ -156,7 +204,7 @@ class InputConditioner:
 
     def reset(self) -> None:
         """Forget the filter state (a new stream starts)."""
-        self._zi = None
+        self._dc_state = None
         self.silent_samples = 0
         self._silence_warned = False
 

@@ -24,9 +24,13 @@ the problem, before a robot starts moving.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
+import os
 import re
+import sys
+import tempfile
 import threading
 import time
 from collections.abc import Iterator
@@ -109,15 +113,41 @@ def _check_path(p: Path) -> None:
         raise InputError(f"{p}: empty file (0 bytes)")
 
 
+@contextlib.contextmanager
+def _native_stderr_to_log(name: str) -> Iterator[None]:
+    """Catch what the C decoders print straight to file descriptor 2 while opening a file.
+
+    libmpg123 writes "Note: Illegal Audio-MPEG-Header ..." lines on stderr for a damaged MP3;
+    the user should see one line from us instead, so the notes go to the debug log.
+    """
+    with tempfile.TemporaryFile(mode="w+b") as capture:
+        sys.stderr.flush()
+        saved = os.dup(2)
+        os.dup2(capture.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            capture.seek(0)
+            notes = capture.read().decode("utf-8", "replace").strip()
+            if notes:
+                log.debug("%s: decoder said: %s", name, " | ".join(notes.splitlines()))
+
+
 def _open(source: str | Path | BinaryIO, name: str) -> sf.SoundFile:
     """Open with libsndfile; every failure an InputError naming the file."""
     # Imported on first use: a microphone run never loads libsndfile.
     import soundfile as sf
 
     try:
-        return sf.SoundFile(source)
+        with _native_stderr_to_log(name):
+            return sf.SoundFile(source)
     except sf.LibsndfileError as exc:
         reason = str(getattr(exc, "error_string", exc)).strip()
+        if "does not exist" in reason and Path(name).is_file():
+            # libsndfile's message for a file whose format it does not recognise
+            reason = "format not recognised"
         raise InputError(f"{name}: unreadable {_label(name)} file: not a readable {READABLE} "
                          f"file (libsndfile: {reason})") from None
     except (OSError, RuntimeError, TypeError) as exc:
@@ -188,6 +218,32 @@ def _repair_and_downmix(data: np.ndarray) -> tuple[np.ndarray, int]:
     return mono, bad
 
 
+# Warn when the mono mix keeps less than this share of the channels' mean energy: channels in
+# antiphase (left = -right) cancel to near silence, and the head would stay still.
+DOWNMIX_MIN_ENERGY_SHARE = 0.1
+
+
+def _downmix_energy(data: np.ndarray, mono: np.ndarray) -> tuple[float, float]:
+    """(mean energy of the channels, energy of the mono mix) of one block (repaired data)."""
+    if data.shape[1] == 1:
+        return 0.0, 0.0
+    with np.errstate(over="ignore", invalid="ignore"):
+        return float(np.mean(np.sum(data * data, axis=0))), float(np.dot(mono, mono))
+
+
+def _warn_downmix_loss(name: str, channels: int, channel_energy: float,
+                       mono_energy: float) -> None:
+    """Log a warning if averaging the channels cancelled most of their energy."""
+    if channels < 2 or not channel_energy > 0 or not math.isfinite(channel_energy):
+        return
+    share = mono_energy / channel_energy
+    if share < DOWNMIX_MIN_ENERGY_SHARE:
+        log.warning("%s: averaging its %d channels to mono kept %.1f%% of their energy (the "
+                    "channels cancel: out of phase?); the motion follows a near-silent mix. "
+                    "Use one channel, e.g. `sox %s left.wav remix 1`", name, channels,
+                    100 * share, Path(name).name)
+
+
 def _read_error(name: str, exc: Exception) -> InputError:
     return InputError(f"{name}: the file cannot be decoded to its end (truncated or corrupt "
                       f"{_label(name)}: {exc})")
@@ -223,6 +279,8 @@ def read_audio(source: str | Path | BinaryIO, sample_rate: int = SAMPLE_RATE_HZ,
     if not len(data):
         raise InputError(f"{name}: the file holds no audio samples")
     x, nonfinite = _repair_and_downmix(data)
+    _warn_downmix_loss(name, info.channels, *_downmix_energy(np.nan_to_num(data, nan=0.0,
+                       posinf=0.0, neginf=0.0) if nonfinite else data, x))
     conversions = list(info.conversions)
     if nonfinite:
         conversions.insert(0, f"{nonfinite} NaN/inf samples -> 0")
@@ -330,6 +388,7 @@ class AudioReader:
         block = max(1024, round(_CHUNK_S * self.info.sample_rate))
         self.nonfinite = self._pending_nonfinite = 0
         read_any = False
+        channel_energy = mono_energy = 0.0
         with self._lock:
             if self._file.closed:
                 return
@@ -346,6 +405,11 @@ class AudioReader:
                 break
             read_any = True
             x, bad = _repair_and_downmix(data)
+            if data.shape[1] > 1:
+                ch, mo = _downmix_energy(np.where(np.isfinite(data), data, 0.0) if bad
+                                         else data, x)
+                channel_energy += ch
+                mono_energy += mo
             if bad:
                 self.nonfinite += bad
                 self._pending_nonfinite += bad
@@ -357,6 +421,7 @@ class AudioReader:
             raise InputError(f"{self.path}: the file holds no audio samples")
         tail = resampler.flush()
         self._maybe_log(final=True)
+        _warn_downmix_loss(str(self.path), self.info.channels, channel_energy, mono_energy)
         if len(tail):
             yield tail.astype(np.float32)
 

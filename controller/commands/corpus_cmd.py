@@ -6,6 +6,8 @@ import argparse
 import json
 import sys
 
+from headsync.controller.commands.flags import number_in
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``corpus synth``, ``corpus stats`` and ``corpus sample`` to the parser."""
@@ -16,10 +18,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "motion, deterministic from a seed")
     s.add_argument("--out", required=True, help="output folder (a previous corpus there is "
                    "replaced; any other non-empty folder is refused)")
-    s.add_argument("--minutes", type=float, default=60.0, help="total audio, at least (60)")
-    s.add_argument("--speakers", type=int, default=12, help="number of speakers (12)")
+    s.add_argument("--minutes", type=number_in(0, 6000, low_open=True), default=60.0,
+                   help="total audio, at least (60)")
+    s.add_argument("--speakers", type=number_in(1, 500, kind=int), default=12,
+                   help="number of speakers (12)")
     s.add_argument("--seed", type=int, default=0, help="corpus seed (0)")
-    s.add_argument("--jobs", type=int, default=2, help="worker processes (2)")
+    s.add_argument("--jobs", type=number_in(1, 64, kind=int), default=2,
+                   help="worker processes (2)")
     s.add_argument("--name", default=None, help="corpus name in corpus.json (folder name)")
     s.add_argument("--quiet", action="store_true", help="no progress line")
     s.set_defaults(func=run_synth)
@@ -42,8 +47,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run_synth(args: argparse.Namespace) -> int:
     """``headsync corpus synth``: generate a synthetic speech and head-motion corpus."""
+    from headsync.core.files import check_output_folder
     from headsync.models.corpus.generate import generate_corpus
 
+    check_output_folder("--out", args.out)
     tty = sys.stderr.isatty()
 
     def progress(done: int, total: int) -> None:
@@ -82,8 +89,10 @@ def run_stats(args: argparse.Namespace) -> int:
 
 def run_sample(args: argparse.Namespace) -> int:
     """``headsync corpus sample``: write a short demo speech WAV."""
+    from headsync.core.files import check_outputs
     from headsync.models.corpus.generate import write_sample
 
+    check_outputs([("OUT", args.out)], make_folders=True)
     duration = write_sample(args.out, seed=args.seed)
     print(f"{args.out}: {duration:.1f} s of speech")
     return 0

@@ -47,15 +47,25 @@ def run(args: argparse.Namespace) -> int:
     from headsync.core.errors import InputError
     from headsync.core.profile import load_profile
     from headsync.core.resources import resolve_path
-    from headsync.firmware_bridge.virtual_bus import VirtualBus, apply_fault_spec, require_linux_pty
+    from headsync.firmware_bridge.virtual_bus import (
+        VirtualBus,
+        apply_fault_spec,
+        check_fault_spec,
+        require_linux_pty,
+    )
 
     require_linux_pty()
     if not 0.0 <= args.drop <= 1.0:
         raise InputError(f"--drop {args.drop}: must be a share within 0..1")
+    if not 0.0 <= args.duration < float("inf"):  # also refuses NaN
+        raise InputError(f"--duration {args.duration}: must be >= 0 seconds (0 = until "
+                         "stopped)")
     # Its own process: the host is elsewhere, so the GIL switch interval can stay as it is.
     profile = load_profile(resolve_path(args.profile or load_config().runtime.profile))
     bus = VirtualBus(profile, physics=make_physics(args.physics, profile), link=args.link,
                      seed=args.seed, timed=not args.untimed, switch_interval_s=None)
+    for spec in args.fault:  # every flag checked before the port and the link exist
+        check_fault_spec(bus, spec)
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set())
                 for sig in (signal.SIGINT, signal.SIGTERM)}

@@ -9,6 +9,9 @@ import logging
 log = logging.getLogger(__name__)
 
 
+# local CCA compares 500 ms windows; a shorter motion has no metric that means anything
+MIN_EVALUATE_FRAMES = 50
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the motion CSV tools ``filter``, ``noise`` and ``evaluate`` to the parser."""
     from headsync.controller.config import FILTER_METHODS
@@ -48,13 +51,28 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     e = sub.add_parser("evaluate", help="compare a predicted motion CSV with a reference",
                        description="Print MSE, normalised MSE, local CCA, symmetrised KL, "
-                       "SPARC and >5 Hz power share of PREDICTION against REFERENCE.")
+                       "SPARC and >5 Hz power share of PREDICTION against REFERENCE. Local "
+                       "CCA and SPARC are computed per speaking region (the whole file "
+                       "without --vad) and averaged weighted by length. SPARC: a region up "
+                       "to 5 s is measured whole; a longer one (and a long file without "
+                       "--vad) is the mean over its 5 s windows, since SPARC only compares "
+                       "on equal lengths (before, a whole file was one SPARC, whose FFT "
+                       "grew with the file). Memory is bounded: the motion itself (24 bytes "
+                       "a frame per file) plus a few MB.")
     e.add_argument("reference")
     e.add_argument("prediction")
     e.add_argument("--vad", metavar="MASK.csv",
                    help="voice-activity CSV (time,speaking): evaluate speaking regions only")
     e.add_argument("--json", action="store_true", help="print JSON instead of a table")
     e.set_defaults(func=run_evaluate)
+
+
+# The config key each filter flag overrides, so a bad value is reported as the flag.
+FILTER_FLAGS = {"filter.method": "--method", "filter.mva.window": "--window",
+                "filter.savgol.window": "--window", "filter.savgol.order": "--order",
+                "filter.gaussian.sigma": "--sigma", "filter.one_euro.min_cutoff_hz":
+                "--min-cutoff", "filter.one_euro.beta": "--beta",
+                "filter.one_euro.d_cutoff_hz": "--d-cutoff"}
 
 
 def _filter_overrides(args: argparse.Namespace) -> dict:
@@ -76,7 +94,13 @@ def run_filter(args: argparse.Namespace) -> int:
     from headsync.controller.filters import make_filter
     from headsync.controller.motion_io import read_motion_csv, write_motion_csv
     from headsync.core.errors import InputError
+    from headsync.core.files import check_outputs
 
+    if not args.match_hf_of:
+        if not args.output:
+            raise InputError("OUTPUT is required unless --match-hf-of is given")
+        check_outputs([("OUTPUT", args.output)], inputs=[args.input, args.config],
+                      make_folders=True)
     motion = read_motion_csv(args.input)
     if args.match_hf_of:
         from headsync.controller.filters.matching import match_hf_share
@@ -93,9 +117,7 @@ def run_filter(args: argparse.Namespace) -> int:
             print(f"Gaussian:       sigma {m.gaussian_sigma:g} frames "
                   f"(share {m.gaussian_share:.5f})")
         return 0
-    if not args.output:
-        raise InputError("OUTPUT is required unless --match-hf-of is given")
-    cfg = load_config(args.config, overrides=_filter_overrides(args))
+    cfg = load_config(args.config, overrides=_filter_overrides(args), flags=FILTER_FLAGS)
     stage = make_filter(cfg, args.method, args.mode)
     write_motion_csv(args.output, stage.offline(motion))
     log.info("%s: %d frames, look-ahead %d frames", args.method, len(motion),
@@ -108,7 +130,20 @@ def run_noise(args: argparse.Namespace) -> int:
     from headsync.controller.motion_io import read_motion_csv, write_motion_csv
     from headsync.controller.noise import add_noise
     from headsync.core.errors import InputError
+    from headsync.core.files import check_outputs
 
+    # the parameters checked here, as flags: the noise functions' own errors ("range() arg 3
+    # must not be zero", "scale < 0") name no flag
+    if args.seed < 0:
+        raise InputError(f"--seed {args.seed}: must be >= 0")
+    if args.kind == "dropout":
+        if not 0.0 <= args.rate <= 1.0:
+            raise InputError(f"--rate {args.rate:g}: the dropout rate must be in [0, 1]")
+        if args.window < 1:
+            raise InputError(f"--window {args.window}: the dropout block must be >= 1 frame")
+    elif not 0.0 <= args.sigma < float("inf"):
+        raise InputError(f"--sigma {args.sigma:g}: the noise std must be a number >= 0")
+    check_outputs([("OUTPUT", args.output)], inputs=[args.input], make_folders=True)
     motion = read_motion_csv(args.input)
     params = ({"rate": args.rate, "window": args.window} if args.kind == "dropout"
               else {"sigma": args.sigma})
@@ -133,11 +168,15 @@ def run_evaluate(args: argparse.Namespace) -> int:
         raise InputError(f"{args.prediction}: {len(pred)} frames, but {args.reference} has "
                          f"{len(ref)} (differ by more than 1 s)")
     n = min(len(ref), len(pred))
+    if n < MIN_EVALUATE_FRAMES:
+        shorter = args.reference if len(ref) == n else args.prediction
+        raise InputError(f"{shorter}: {n} frames; evaluating needs at least "
+                         f"{MIN_EVALUATE_FRAMES} (one 500 ms window of local CCA)")
     vad = read_vad_csv(args.vad)[:n] if args.vad else None
     try:
         result = evaluate(ref[:n], pred[:n], vad)
     except ValueError as exc:
-        raise InputError(f"{args.vad}: {exc}") from None
+        raise InputError(f"{args.vad or args.prediction}: {exc}") from None
     if args.json:
         print(json.dumps(result, indent=2))
     else:

@@ -5,7 +5,9 @@ AUDIO is WAV, FLAC, OGG (Vorbis, Opus) or MP3, any rate or channel count (read b
 
 It runs the same streaming pipeline as ``headsync run`` (MFCC, regressor, motion filter,
 head mapper) over the file in one-second blocks and writes the filtered rotation vectors as
-a motion CSV (``time,rx,ry,rz``, 100 Hz, radians), optionally the joint targets too.
+a motion CSV (``time,rx,ry,rz``, 100 Hz, radians), optionally the joint targets too. The file
+is read a second at a time and the rows are written as they come, so memory stays the same
+however long the audio is; each output file appears only once it is complete.
 """
 
 from __future__ import annotations
@@ -37,43 +39,48 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_predict)
 
 
-def write_joints_csv(path: str, joints, fs: float) -> None:
-    """Joint targets (n, 3) as ``time,pan,tilt,roll`` at ``fs`` Hz."""
-    import csv
-    from pathlib import Path
-
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with out.open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(("time", "pan", "tilt", "roll"))
-        for i, (pan, tilt, roll) in enumerate(joints):
-            w.writerow([f"{i / fs:.6f}", f"{pan:.9g}", f"{tilt:.9g}", f"{roll:.9g}"])
+JOINTS_HEADER = ("time", "pan", "tilt", "roll")
 
 
 def run_predict(args: argparse.Namespace) -> int:
     """``headsync predict``: run the pipeline over an audio file and write motion CSV."""
+    import contextlib
     import time
 
     from headsync.controller.config import load_config
-    from headsync.controller.motion_io import write_motion_csv
-    from headsync.controller.pipeline import build_pipeline, read_wav
-    from headsync.core.rates import FRAME_RATE_HZ, SAMPLE_RATE_HZ
+    from headsync.controller.motion_io import motion_csv_output
+    from headsync.controller.pipeline import AudioFileStream, build_pipeline
+    from headsync.core.files import check_outputs
+    from headsync.core.rates import SAMPLE_RATE_HZ
 
+    # every output checked before any work: none may be an input, a folder, read-only or
+    # another output (`predict a.wav o.csv --raw o.csv` would replace the motion)
+    check_outputs([("OUT.csv", args.output), ("--joints", args.joints), ("--raw", args.raw)],
+                  inputs=[args.audio, args.config], make_folders=True)
     cfg = load_config(args.config)
-    audio = read_wav(args.audio)
-    pipeline = build_pipeline(cfg, args.mode, filter_method=args.filter)
-    t0 = time.perf_counter()
-    frames = pipeline.run(audio)
-    elapsed = time.perf_counter() - t0
-    write_motion_csv(args.output, frames.filtered)
-    if args.joints:
-        write_joints_csv(args.joints, frames.targets, FRAME_RATE_HZ)
-    if args.raw:
-        write_motion_csv(args.raw, frames.raw)
-    seconds = len(audio) / SAMPLE_RATE_HZ
+    stream = AudioFileStream(args.audio)  # the header is checked here, before any output
+    with contextlib.ExitStack() as outputs:
+        outputs.callback(stream.close)
+        pipeline = build_pipeline(cfg, args.mode, filter_method=args.filter)
+        # Streamed: a second of audio at a time in, the rows out as they come, so memory
+        # does not grow with the file; each output appears only once complete.
+        motion = outputs.enter_context(motion_csv_output(args.output))
+        joints = (outputs.enter_context(motion_csv_output(args.joints, JOINTS_HEADER))
+                  if args.joints else None)
+        raw = outputs.enter_context(motion_csv_output(args.raw)) if args.raw else None
+        t0 = time.perf_counter()
+        n_frames = 0
+        for frames in stream.frames(pipeline):
+            motion.write(frames.filtered)
+            if joints is not None:
+                joints.write(frames.targets)
+            if raw is not None:
+                raw.write(frames.raw)
+            n_frames += len(frames)
+        elapsed = time.perf_counter() - t0
+    seconds = stream.samples / SAMPLE_RATE_HZ
     speed = seconds / elapsed if elapsed > 0 else float("inf")
-    print(f"{args.output}: {len(frames)} frames ({seconds:.2f} s of audio), mode "
+    print(f"{args.output}: {n_frames} frames ({seconds:.2f} s of audio), mode "
           f"{pipeline.mode}, filter {pipeline.filter_name}, look-ahead "
           f"{pipeline.lookahead_ms:.1f} ms, {speed:.0f}x real time")
     return 0

@@ -47,6 +47,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+# The config key each flag overrides, so a bad value is reported as the flag.
+OVERRIDE_FLAGS = {"mode": "--mode", "filter.method": "--filter", "runtime.backend": "--backend",
+                  "runtime.profile": "--profile", "runtime.telemetry": "--telemetry"}
+
+
 def _overrides(args: argparse.Namespace) -> dict:
     over: dict = {}
     runtime: dict = {}
@@ -90,13 +95,22 @@ def run(args: argparse.Namespace) -> int:
     from headsync.controller.runtime import Runtime
     from headsync.controller.status import StatusLine
     from headsync.core.errors import InputError
+    from headsync.core.files import check_outputs
     from headsync.core.profile import load_profile
     from headsync.core.resources import resolve_path
 
     if args.duration is not None and not args.duration > 0:
         raise InputError(f"--duration {args.duration}: must be > 0 seconds")
-    config = load_config(args.config, _overrides(args))
+    config = load_config(args.config, _overrides(args), flags=OVERRIDE_FLAGS)
     profile_path = resolve_path(config.runtime.profile)
+    # Every file the run writes, checked before the head moves: none may be an input, a
+    # folder or read-only (a summary found unwritable at exit loses the run's record).
+    audio_file = None if args.input == "mic" or args.input.startswith("tts:") else args.input
+    telemetry_flag = "--telemetry" if args.telemetry is not None else "runtime.telemetry"
+    check_outputs([(telemetry_flag, config.runtime.telemetry or None),
+                   ("--summary-json", args.summary_json),
+                   ("--port", args.port if config.runtime.backend == "dry-run" else None)],
+                  inputs=[audio_file, args.config, profile_path], make_folders=True)
     profile = load_profile(profile_path)
     mode = config.mode
     pipeline = build_pipeline(config, mode, profile=profile)
@@ -123,12 +137,16 @@ def run(args: argparse.Namespace) -> int:
         if player is not None:
             player.close()
         raise
-    log.info("%s mode, %s filter, look-ahead %.1f ms (%s), presentation delay %.1f ms",
+    log.info("%s mode, %s filter, look-ahead %.1f ms (%s), targets written %.1f ms after "
+             "capture, each joint its servo lag early (%s ms): head and sound (--play-audio) "
+             "%.1f ms after capture",
              mode, config.filter.method, runtime.lookahead_ms,
              ", ".join(f"{k} {v:g}" for k, v in runtime.breakdown.items()),
+             runtime.command_delay_s * 1e3, "/".join(f"{v:g}" for v in runtime.servo_lag_ms),
              runtime.delay_s * 1e3)
     summary = runtime.run()
     lat = summary["latency_ms"]
     print(json.dumps({k: summary[k] for k in ("frames", "late_frames", "lookahead_ms",
+                                              "audio_delay_ms", "speech_to_motion_ms",
                                               "bus_errors", "stopped_by")} | {"latency_ms": lat}))
     return 0

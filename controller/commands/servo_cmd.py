@@ -52,6 +52,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help="read one line from stdin per step instead of prompting a terminal")
     cal.add_argument("--dry-run", action="store_true",
                      help="show the values, do not write the profile")
+    cal.add_argument("--lag", action="store_true",
+                     help="instead of limits: measure how long each joint takes to follow "
+                     "its target (the head moves by itself, a few degrees around neutral, "
+                     "for about 9 s) and write it as lag_ms, which headsync run compensates")
     cal.set_defaults(func=run_calibrate)
 
     servo = sub.add_parser("servo", help="one servo: info, torque, reboot, set ID or baud",
@@ -85,12 +89,24 @@ def _sdk_bauds() -> list[int]:
     return [b for b in BAUD_RATES.values() if probe.getCFlagBaud(b) > 0]
 
 
+def _check_baud(flag: str, baud: int) -> None:
+    """Refuse a baud rate that no X-series servo can be set to (before any port is opened)."""
+    from headsync.core.errors import InputError
+    from headsync.firmware_bridge.tables import BAUD_RATES
+
+    if baud not in BAUD_RATES.values():
+        raise InputError(f"{flag} {baud}: not an X-series baud rate (choose from "
+                         f"{', '.join(str(b) for b in sorted(BAUD_RATES.values()))})")
+
+
 def run_scan(args: argparse.Namespace) -> int:
     """``headsync scan``: ping a port (at one or every baud rate) and list the servos."""
     from headsync.core.errors import RuntimeFailure
     from headsync.firmware_bridge.bus import DynamixelBus
     from headsync.firmware_bridge.tables import MODEL_BY_NUMBER
 
+    if not args.all_bauds:
+        _check_baud("--baud", args.baud)
     bauds = _sdk_bauds() if args.all_bauds else [args.baud]
     rows = []
     for baud in bauds:
@@ -128,6 +144,7 @@ def _open_one(port: str, baud: int, dxl_id: int):
 
     if not 0 <= dxl_id <= 252:
         raise InputError(f"--id {dxl_id}: servo IDs are 0..252")
+    _check_baud("--baud", baud)
     bus = DynamixelBus(port, baud, max_retries=2)
     bus.open()
     try:
@@ -342,6 +359,7 @@ def _calibration_destination(profile_path: Path, out: str | None) -> Path:
 def run_calibrate(args: argparse.Namespace) -> int:
     """``headsync calibrate``: record neutral pose and joint limits into a profile copy."""
     from headsync.core.errors import InputError, RuntimeFailure
+    from headsync.core.files import check_outputs
     from headsync.core.joints import JOINT_ORDER
     from headsync.core.profile import load_profile
     from headsync.core.resources import resolve_path
@@ -349,16 +367,28 @@ def run_calibrate(args: argparse.Namespace) -> int:
     from headsync.firmware_bridge.calibration import compute_calibration, write_profile
     from headsync.firmware_bridge.driver import DynamixelHead
 
-    if args.min_span_deg <= 0 or args.margin_deg < 0:
-        raise InputError("--min-span-deg must be > 0 and --margin-deg >= 0")
+    # not (x <= 0) so that NaN is refused too; a margin or span of half a turn is no joint's
+    if not (0 < args.min_span_deg <= 360) or not (0 <= args.margin_deg <= 180):
+        raise InputError(f"--min-span-deg {args.min_span_deg}, --margin-deg {args.margin_deg}: "
+                         "the span must be within 0 < s <= 360 and the margin 0 <= m <= 180")
+    if args.baud is not None:
+        _check_baud("--baud", args.baud)
     # as `headsync run --profile` does: a shipped name like config/robots/... from any folder
     profile_path = resolve_path(args.profile)
     profile = load_profile(profile_path)
     dest = _calibration_destination(profile_path, args.out)
+    if not args.dry_run:
+        from headsync.firmware_bridge.calibration import resolve_destination
+
+        # a folder, a read-only file or an unwritable folder is refused before the head moves
+        check_outputs([("--out" if args.out else "calibrated profile", resolve_destination(dest))],
+                      make_folders=True)
     if args.baud is not None:
         import dataclasses
 
         profile = dataclasses.replace(profile, baud_rate=args.baud)
+    if getattr(args, "lag", False):
+        return _run_lag_calibration(args, profile, profile_path, dest)
     prompt = _Prompter(args.non_interactive)
     head = DynamixelHead(profile, None, args.port)
     head.connect()
@@ -390,9 +420,53 @@ def run_calibrate(args: argparse.Namespace) -> int:
     if args.dry_run:
         print(f"dry run: profile not written (would write {dest})")
         return 0
-    backup = write_profile(profile_path, values, dest)
+    try:
+        backup = write_profile(profile_path, values, dest)
+    except OSError as exc:  # e.g. the disk filled up; the previous file is left as it was
+        raise RuntimeFailure(f"{dest}: cannot write the calibrated profile: "
+                             f"{exc.strerror or exc}") from exc
     kept = f" (previous version kept as {backup})" if backup is not None else ""
     print(f"wrote {dest}{kept}")
     print(f"use it with --profile {dest}, e.g. headsync run --backend dynamixel --profile "
           f"{dest} --port {args.port}, or set runtime.profile = \"{dest}\" in your config")
+    return 0
+
+
+def _run_lag_calibration(args: argparse.Namespace, profile, profile_path: Path,
+                         dest: Path) -> int:
+    """``headsync calibrate --lag``: chirp every joint, fit and write each joint's lag_ms."""
+    from headsync.controller.config import load_config
+    from headsync.core.errors import RuntimeFailure
+    from headsync.core.joints import JOINT_ORDER
+    from headsync.firmware_bridge.bus import BusError
+    from headsync.firmware_bridge.driver import DynamixelHead
+    from headsync.firmware_bridge.lag_calibration import measure_lag, write_lag
+
+    config = load_config()
+    head = DynamixelHead(profile, config, args.port)
+    print("The head moves by itself for about 10 s: a few degrees around neutral on every "
+          "joint. Keep clear of it.", flush=True)
+    try:
+        head.start()
+        try:
+            head.ramp_to(head.neutral)
+            result = measure_lag(head, config.runtime.control_rate_hz)
+        finally:
+            head.stop()
+    except BusError as exc:
+        raise RuntimeFailure(str(exc)) from exc
+    for n in JOINT_ORDER:
+        print(f"{n:<5} lag_ms {result.lag_ms[n]:.1f}  (was {profile.joint(n).lag_ms:g})")
+    if result.missed_reads:
+        print(f"{result.missed_reads} Sync Reads went unanswered and were left out")
+    if args.dry_run:
+        print(f"dry run: profile not written (would write {dest})")
+        return 0
+    try:
+        backup = write_lag(profile_path, result, dest)
+    except OSError as exc:
+        raise RuntimeFailure(f"{dest}: cannot write the profile: {exc.strerror or exc}") from exc
+    kept = f" (previous version kept as {backup})" if backup is not None else ""
+    print(f"wrote {dest}{kept}")
+    print(f"use it with --profile {dest}")
     return 0

@@ -16,7 +16,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "energy, raw and filtered motion, joint targets against read-back "
                     "positions, and per-frame latency. Works on files cut short by a crash.")
     plot.add_argument("file", help="telemetry CSV")
-    plot.add_argument("--out", default=None, help="PNG to write (default: FILE with .png)")
+    plot.add_argument("--out", default=None, help="PNG to write (default: FILE with .png; "
+                      "a folder: FILE's name with .png in it)")
     plot.set_defaults(func=run_plot)
 
 
@@ -24,14 +25,27 @@ def run_plot(args: argparse.Namespace) -> int:
     """``headsync telemetry plot``: draw a telemetry CSV recorded by ``headsync run``."""
     from headsync.controller.telemetry import read_telemetry
     from headsync.core.errors import InputError
+    from headsync.core.files import check_outputs
 
+    out = Path(args.out) if args.out else Path(args.file).with_suffix(".png")
+    if args.out and out.is_dir():
+        out = out / Path(args.file).with_suffix(".png").name
+    # a FILE named x.png would be its own default output; checked before the plot is drawn
+    check_outputs([("--out" if args.out else "the plot", out)], inputs=[args.file],
+                  make_folders=True)
     tel = read_telemetry(args.file)
     if len(tel) == 0:
         raise InputError(f"{args.file}: telemetry holds no rows")
-    out = Path(args.out) if args.out else Path(args.file).with_suffix(".png")
     plot_telemetry(tel, out)
     print(f"wrote {out} ({len(tel)} rows{', file was cut short' if tel.truncated else ''})")
     return 0
+
+
+def _ms(value: object) -> str:
+    """A metadata duration for the title: ``250 ms``, or ``?`` if it is not a number."""
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        return f"{value:.0f} ms"
+    return "?"
 
 
 def plot_telemetry(tel, out: Path) -> None:
@@ -43,6 +57,7 @@ def plot_telemetry(tel, out: Path) -> None:
     import numpy as np
 
     from headsync.core.errors import InputError
+    from headsync.core.files import atomic_output
 
     t = tel["t"] - tel["t"][0]
     phase = tel["phase"]
@@ -53,7 +68,7 @@ def plot_telemetry(tel, out: Path) -> None:
     ax.plot(t[run], tel["energy"][run], lw=0.8, color="0.3")
     ax.set_ylabel("energy (dB)")
     title = (f"{tel.meta.get('input', '')}  mode {tel.meta.get('mode', '?')}  backend "
-             f"{tel.meta.get('backend', '?')}  look-ahead {tel.meta.get('lookahead_ms', 0):.0f} ms")
+             f"{tel.meta.get('backend', '?')}  look-ahead {_ms(tel.meta.get('lookahead_ms'))}")
     ax.set_title(title.strip())
     ax = axes[1]
     raw, filt = tel.triple("raw"), tel.triple("filt")
@@ -87,7 +102,9 @@ def plot_telemetry(tel, out: Path) -> None:
     fig.tight_layout()
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(out, dpi=100)
+        # format given: written as PNG whatever the name ends in (the name printed is real)
+        with atomic_output(out, "wb") as fh:
+            fig.savefig(fh, dpi=100, format="png")
     except OSError as exc:
         raise InputError(f"{out}: cannot write: {exc.strerror}") from None
     finally:

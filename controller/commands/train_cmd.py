@@ -13,6 +13,8 @@ import sys
 import time
 from pathlib import Path
 
+from headsync.controller.commands.flags import number_in
+
 log = logging.getLogger(__name__)
 
 QUICK_MINUTES = 1.0
@@ -34,11 +36,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="models", help="where models, cards and report go")
     p.add_argument("--quick", action="store_true",
                    help="tiny corpus (~1 min with --synth) and 1-2 epochs: a smoke test")
-    p.add_argument("--epochs", type=int, help="cap the epochs of every model")
+    p.add_argument("--epochs", type=number_in(1, 100000, kind=int),
+                   help="cap the epochs of every model")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
-    p.add_argument("--minutes", type=float, default=60.0, help="--synth corpus length")
-    p.add_argument("--speakers", type=int, default=12, help="--synth speakers")
+    p.add_argument("--threads", type=number_in(1, 256, kind=int), default=2,
+                   help="torch threads (default 2)")
+    p.add_argument("--minutes", type=number_in(0, 6000, low_open=True), default=60.0,
+                   help="--synth corpus length")
+    p.add_argument("--speakers", type=number_in(1, 500, kind=int), default=12,
+                   help="--synth speakers")
     p.add_argument("--no-study", action="store_true", help="skip Tables 1-2")
     p.add_argument("--no-report", action="store_true", help="skip evaluation and report")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -88,6 +94,7 @@ def _synth(corpus: Path, minutes: float, speakers: int, seed: int, progress: boo
 def run_train(args: argparse.Namespace) -> int:
     """``headsync train``: train, select and export the shipped models from a corpus."""
     from headsync.core.errors import InputError
+    from headsync.core.files import check_output_folder
     from headsync.models.training.train import Plan, load_dataset, run_training
 
     t0 = time.perf_counter()
@@ -100,6 +107,10 @@ def run_train(args: argparse.Namespace) -> int:
     if not args.synth and not args.corpus:
         raise InputError("give --corpus DIR, or --synth to generate the synthesised corpus")
     corpus = Path(args.corpus) if args.corpus else _default_corpus(out, args.quick)
+    # the outputs checked before an hour of training, not when the first model is saved
+    check_output_folder("--out", out, inputs=[corpus])
+    if args.synth:
+        check_output_folder("--corpus", corpus)
     synth_info = None
     if args.synth:
         minutes = QUICK_MINUTES if args.quick else args.minutes
@@ -183,17 +194,26 @@ def _print_summary(summary, synth_info, study_s: float, eval_s: float, total: fl
 def run_report(args: argparse.Namespace) -> int:
     """``headsync report``: evaluate the shipped models and write REPORT.md."""
     from headsync.core.errors import InputError
+    from headsync.core.files import check_output_folder, check_outputs
     from headsync.models.training.report import write_report
 
     out = Path(args.out)
     data = out / "report_data"
+    # REPORT.md and the results are written after the evaluation: refuse a bad --out first
+    check_output_folder("--out", out, inputs=[args.corpus])
+    if out.is_dir():
+        check_outputs([("--out", out / "REPORT.md")]
+                      + ([("--out", data / "results.json")] if data.is_dir() and
+                         not args.no_eval else []))
     command = "headsync " + " ".join(sys.argv[1:]) if sys.argv[0].endswith("headsync") \
         else f"headsync report --out {out}"
     corpus = args.corpus
     if corpus is None:
         try:
-            corpus = json.loads((data / "training.json").read_text())["corpus"]
-        except (OSError, KeyError, json.JSONDecodeError):
+            corpus = json.loads((data / "training.json").read_text(encoding="utf-8"))["corpus"]
+        except (OSError, KeyError, TypeError, ValueError):  # missing, not JSON, not UTF-8
+            corpus = None
+        if not isinstance(corpus, str):  # a training record from elsewhere: ask for --corpus
             corpus = None
     if not args.no_eval:
         if corpus is None or not Path(corpus).is_dir():

@@ -172,6 +172,11 @@ def motion_stats(motions: list[np.ndarray], vads: list[np.ndarray] | None = None
     return stats
 
 
+# what compare_to_reference reads of the pooled real statistics
+REFERENCE_KEYS = ("angle_std_deg", "velocity_std_deg_s", "lowpass_5hz", "angle_band",
+                  "angle_corr", "psd")
+
+
 def load_reference(path: str | Path = REFERENCE_PATH) -> dict:
     """The real head-motion statistics (JSON).
 
@@ -180,11 +185,23 @@ def load_reference(path: str | Path = REFERENCE_PATH) -> dict:
     """
     path = Path(path)
     try:
-        return json.loads(path.read_text())
+        reference = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise InputError(f"{path}: reference statistics not found") from None
     except json.JSONDecodeError as exc:
         raise InputError(f"{path}: not valid JSON ({exc})") from None
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not UTF-8 text, so not a reference statistics JSON") from None
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read: {exc.strerror}") from None
+    sources = reference.get("sources") if isinstance(reference, dict) else None
+    pooled = sources.get("pooled") if isinstance(sources, dict) else None
+    rotvec = pooled.get("rotvec") if isinstance(pooled, dict) else None
+    missing = [k for k in REFERENCE_KEYS if not isinstance(rotvec, dict) or k not in rotvec]
+    if missing:
+        raise InputError(f"{path}: not a reference statistics file: sources.pooled.rotvec "
+                         f"lacks {', '.join(missing)} (see models/reference/README.md)")
+    return reference
 
 
 def load_corpus_motion(corpus_dir: str | Path, speakers: list[str] | None = None

@@ -29,6 +29,7 @@ import numpy as np
 
 from headsync.controller.motion_io import write_motion_csv
 from headsync.core.errors import InputError
+from headsync.core.files import write_text_atomically
 from headsync.core.rates import FRAME_RATE_HZ, SAMPLE_RATE_HZ
 from headsync.models.corpus import motion, prosody, synth
 from headsync.models.corpus.speakers import SpeakerStyle, make_speakers, make_splits
@@ -225,7 +226,7 @@ def generate_corpus(out: str | Path, minutes: float = 60.0, n_speakers: int = 12
         "splits": make_splits([s.name for s in speakers]),
         "files": files,
     }
-    (out / "corpus.json").write_text(json.dumps(meta, indent=1) + "\n")
+    write_text_atomically(out / "corpus.json", json.dumps(meta, indent=1) + "\n")
     elapsed = time.perf_counter() - t0
     log.info("corpus %s: %.1f min, %d speakers, %d files in %.1f s", out, total_s / 60,
              n_speakers, len(files), elapsed)

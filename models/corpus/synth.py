@@ -308,9 +308,11 @@ def to_pcm16(audio: np.ndarray) -> np.ndarray:
 
 def write_wav(path: str | Path, audio: np.ndarray, rate: int = SAMPLE_RATE_HZ) -> None:
     """Write mono PCM16."""
+    from headsync.core.files import atomic_output
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with wave.open(str(path), "wb") as w:
+    with atomic_output(path, "wb") as fh, wave.open(fh, "wb") as w:
         w.setnchannels(1)
         w.setsampwidth(2)
         w.setframerate(rate)

@@ -229,7 +229,11 @@ def _shipped_postfilter_design(models_dir: Path) -> str | None:
     record = models_dir / "report_data" / "training.json"
     if not record.exists():
         return None
-    return json.loads(record.read_text()).get("selection", {}).get("postfilter", {}).get("chosen")
+    try:
+        data = json.loads(record.read_text(encoding="utf-8"))
+        return data.get("selection", {}).get("postfilter", {}).get("chosen")
+    except (OSError, ValueError, AttributeError):  # unreadable, not JSON, not UTF-8, no dict
+        return None
 
 
 def evaluate_models(ds: Dataset, models_dir: Path, candidates_dir: Path | None = None,

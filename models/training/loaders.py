@@ -387,8 +387,10 @@ def load_corpus(root: str | Path, progress: bool = False) -> RawCorpus:
     problems: list[Problem] = []
     if meta_path.exists():
         try:
-            meta = json.loads(meta_path.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
+            meta = json.loads(meta_path.read_text(encoding="utf-8"))
+            if not isinstance(meta, dict):
+                raise ValueError("not a JSON object")
+        except (OSError, ValueError) as exc:  # ValueError: not JSON, or not UTF-8 text
             problems.append(Problem(str(meta_path), f"unreadable corpus.json ({exc}); "
                                     "using automatic splits"))
             meta = {}

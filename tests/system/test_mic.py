@@ -373,8 +373,15 @@ def test_headsync_run_with_input_mic(pulse, model_config, tmp_path):
 
 def test_play_audio_lines_up_sound_and_motion(pulse, model_config, tmp_path):
     """``headsync run --play-audio``: each click of the input is heard (recorded from the
-    sink's monitor) when the motion frame centred on it is written to the head."""
+    sink's monitor) when the motion frame centred on it is presented: its first write (to
+    the joints with the longest servo lead) plus that lead, so the head arrives with it."""
     from headsync.controller.audio.mic import MicSource
+    from headsync.core.servo_lag import lead_ticks
+
+    cfg = load_config(model_config)
+    rate = cfg.runtime.control_rate_hz
+    lead_s = int(lead_ticks(load_profile(resolve_path(cfg.runtime.profile)).lags_ms(),
+                            rate).max()) / rate
 
     n = 4 * SR
     x = np.zeros(n, np.float32)
@@ -406,8 +413,7 @@ def test_play_audio_lines_up_sound_and_motion(pulse, model_config, tmp_path):
     onsets = np.nonzero(loud[1:] & ~loud[:-1])[0] + 1
     heard = times[[o for i, o in enumerate(onsets) if i == 0 or o - onsets[i - 1] > 1000]]
     assert len(heard) == len(clicks)
-    err_ms = np.array([(h - written[c // 160]) * 1e3 for h, c in zip(heard, clicks,
-                                                                      strict=True)
-                       if c // 160 in written])
+    err_ms = np.array([(h - written[c // 160] - lead_s) * 1e3
+                       for h, c in zip(heard, clicks, strict=True) if c // 160 in written])
     assert len(err_ms) >= len(clicks) - 1
     assert np.max(np.abs(err_ms)) <= 10.0, err_ms

@@ -8,9 +8,11 @@ THRESHOLD.
 
 Predicted, without real time: the same pipeline offline says at which frame the targets
 leave rest and the deterministic in-process head says at which frame it follows; the
-controller's own latency accounting (``Runtime.delay_s`` = look-ahead + one audio block +
-margin, what it reports as each frame's capture-to-write latency) says when that frame is
-written. Measured and predicted must agree within 20 ms.
+controller's own latency accounting says when that frame is written: each frame's first
+write ``Runtime.command_delay_s`` (look-ahead + one audio block + margin) after capture, its
+presentation (``Runtime.delay_s``, the sound with --play-audio) the longest servo lead later,
+each joint written its own lead (the profile's ``lag_ms``) before that; the offline head is
+driven the same way (``shift_early``). Measured and predicted must agree within 20 ms.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from headsync.controller.pipeline import build_pipeline
 from headsync.controller.runtime import Runtime
 from headsync.controller.status import StatusLine
 from headsync.controller.telemetry import read_telemetry
+from headsync.core.servo_lag import lead_ticks, shift_early
 from headsync.sim.backend import MujocoHead
 from headsync.sim.playback import simulate, targets_from_audio
 from tests.sim_helpers import (
@@ -61,7 +64,10 @@ def _run(tmp_path, mode: str) -> dict:
 
     # offline: which frame the targets leave rest at, and which tick the head follows at
     offline = targets_from_audio(audio, config, profile, None, mode)["targets"]
-    positions, _, _ = simulate(offline, profile, config)   # row k: the head at tick k
+    lead = lead_ticks(profile.lags_ms(), config.runtime.control_rate_hz)
+    # row k: the head at tick k, each joint written its lead early (row k = frame k's
+    # presentation time)
+    positions, _, _ = simulate(shift_early(offline, lead), profile, config)
     k_cmd = _first_departure(offline, rest, after)
     k_head = _first_departure(positions, rest, after)
 
@@ -82,7 +88,7 @@ def _run(tmp_path, mode: str) -> dict:
     i_m = _first_departure(read, rest, after)
     measured = t[i_m] + dt
     # frame k_head's tick comes (k_head - k_on) ticks after the onset frame's, which is
-    # written one presentation delay after the onset was captured
+    # presented one presentation delay after the onset was captured
     predicted = t0 + runtime.delay_s + (k_head - k_on) * dt
     return {"summary": summary, "runtime": runtime, "latency_ms": latency,
             "measured": measured, "predicted": predicted,
@@ -96,7 +102,9 @@ def test_head_moves_when_the_latency_accounting_says(tmp_path, mode) -> None:
     r = _run(tmp_path, mode)
     runtime = r["runtime"]
     # the accounting itself: every frame written one presentation delay after its capture
-    assert np.median(r["latency_ms"]) == pytest.approx(runtime.delay_s * 1e3, abs=TOLERANCE_MS)
+    assert np.median(r["latency_ms"]) == pytest.approx(runtime.command_delay_s * 1e3,
+                                                       abs=TOLERANCE_MS)
+    assert runtime.delay_s == pytest.approx(runtime.command_delay_s + 0.02)  # stiff: 21 ms
     assert 0.0 < r["servo_ms"] < 60.0
     error_ms = (r["measured"] - r["predicted"]) * 1e3
     assert abs(error_ms) <= TOLERANCE_MS, (

@@ -336,3 +336,73 @@ def test_missing_model_file_is_an_input_error_before_anything_runs(model_config,
                                                            "postfilter": "x.onnx"}}})
     with pytest.raises(InputError, match=r"no\.onnx"):
         build_pipeline(cfg, "paper")
+
+
+# --- lag compensation ----------------------------------------------------------------------
+
+
+def _scripted_run(model_config, tmp_path, lags_ms):
+    """Dry run of a scripted pipeline whose frame i has target i * 1 mrad on every joint (so
+    each joint's telemetry says which frame it shows), with the profile's lags replaced."""
+    import dataclasses
+
+    from headsync.core.head import JOINT_ORDER
+    from tests.scripted_pipeline import ScriptedPipeline
+
+    cfg = load_config(model_config)
+    base = load_profile(resolve_path(cfg.runtime.profile))
+    profile = dataclasses.replace(base, joints={
+        n: dataclasses.replace(base.joint(n), lag_ms=lag, neutral_rad=0.0)
+        for n, lag in zip(JOINT_ORDER, lags_ms, strict=True)})
+    n = 150
+    script = np.repeat((np.arange(n) * 1e-3)[:, None], 3, axis=1)
+    wav = write_wav(tmp_path / "silence.wav", np.zeros(int(1.0 * SR), np.float32))
+    head = DryRunHead(profile, cfg, initial_pose=np.zeros(3))
+    rt = Runtime(cfg, profile, head, ScriptedPipeline(script, lookahead_frames=20),
+                 WavSource(wav), telemetry_path=tmp_path / "telemetry.csv",
+                 status=StatusLine(enabled=False))
+    summary = rt.run()
+    tel = read_telemetry(tmp_path / "telemetry.csv")
+    run = tel["phase"] == "run"
+    frame, t, t_cap = tel["frame"][run], tel["t"][run], tel["t_capture"][run]
+    shown = np.rint(tel.triple("target")[run] / 1e-3)  # the frame each joint shows
+    t_cap0 = float(np.median(t_cap - frame * 0.01))     # capture time of frame 0
+    # per joint: capture of the frame it shows -> its write, only where it shows a new frame
+    late_ms = []
+    for j in range(3):
+        rows = np.flatnonzero(np.diff(shown[:, j], prepend=-1) > 0)
+        rows = rows[(shown[rows, j] > 5) & (shown[rows, j] < n - 5)]
+        late_ms.append(np.median(t[rows] - (t_cap0 + shown[rows, j] * 0.01)) * 1e3)
+    return rt, summary, np.array(late_ms)
+
+
+def test_each_joint_is_written_its_servo_lag_early_out_of_a_longer_presentation_delay(
+        model_config, tmp_path):
+    # 54 / 63 / 41 ms of lag -> 5 / 6 / 4 ticks early: the sound and the head at D, which
+    # grows by the longest lead (no frame is ready earlier than the command delay)
+    rt, summary, written_ms = _scripted_run(model_config, tmp_path, (54.4, 62.7, 41.0))
+    assert rt.lead_ticks.tolist() == [5, 6, 4]
+    d0 = rt.command_delay_s * 1e3
+    assert d0 == pytest.approx(200.0 + 10.0 + 5.0)
+    assert summary["audio_delay_ms"] == pytest.approx(d0 + 60.0)
+    assert summary["presentation_delay_ms"] == summary["audio_delay_ms"]
+    # each joint written (its lead) before the presentation time, to within the tick jitter
+    expected = summary["audio_delay_ms"] - np.array([50.0, 60.0, 40.0])
+    assert np.abs(written_ms - expected).max() <= 3.0, (written_ms, expected)
+    # the measured command latency is the first write; the head arrives at the sound
+    assert summary["latency_ms"]["p50"] == pytest.approx(d0, abs=3.0)
+    assert summary["speech_to_motion_ms"] == pytest.approx(summary["audio_delay_ms"], abs=5.0)
+    by_joint = summary["speech_to_motion_by_joint_ms"]
+    assert by_joint["roll"] == pytest.approx(summary["latency_ms"]["p50"] + 20.0 + 41.0)
+    assert summary["late_frames"] == 0
+    assert summary["frames"] + summary["dropped_frames"] == summary["frames_produced"]
+
+
+def test_without_a_known_lag_every_joint_is_written_at_the_presentation_time(
+        model_config, tmp_path):
+    rt, summary, written_ms = _scripted_run(model_config, tmp_path, (0.0, 0.0, 0.0))
+    assert rt.lead_ticks.tolist() == [0, 0, 0]
+    assert summary["audio_delay_ms"] == pytest.approx(rt.command_delay_s * 1e3)
+    assert np.abs(written_ms - summary["audio_delay_ms"]).max() <= 3.0
+    assert summary["servo_lag_known"] is False
+    assert summary["frames"] + summary["dropped_frames"] == summary["frames_produced"]
