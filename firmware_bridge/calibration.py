@@ -53,6 +53,10 @@ class JointCalibration:
         return {k: getattr(self, k) for k in CALIBRATED_KEYS}
 
 
+# A recorded end this close to neutral means the joint was not moved at all.
+NOT_MOVED_RAD = math.radians(1.0)
+
+
 def compute_calibration(profile: RobotProfile, neutral: dict[str, float],
                         lows: dict[str, float], highs: dict[str, float],
                         min_span_rad: float = DEFAULT_MIN_SPAN_RAD,
@@ -78,6 +82,13 @@ def compute_calibration(profile: RobotProfile, neutral: dict[str, float],
     for name in JOINT_ORDER:
         d = profile.joint(name).direction
         r0, lo, hi = neutral[name], lows[name], highs[name]
+        if max(abs(lo - r0), abs(hi - r0)) < NOT_MOVED_RAD:
+            # an unmoved joint reads min = max = neutral (give or take a tick): "inverted"
+            # would send the user looking for a wiring fault that is not there
+            raise InputError(
+                f"joints.{name}: the joint did not move (both recorded ends within "
+                f"{math.degrees(NOT_MOVED_RAD):.0f} deg of neutral); move it by hand to its "
+                "negative end and then its positive end when asked, with torque off")
         if not lo < hi:
             raise InputError(
                 f"joints.{name}: recorded minimum {lo - r0:+.3f} rad is not below the maximum "

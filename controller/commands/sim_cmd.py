@@ -93,6 +93,12 @@ def run(args: argparse.Namespace) -> int:
     source = Path(args.input)
     if not source.is_file():
         raise InputError(f"{source}: file not found")
+    from headsync.core.files import check_output_folder, check_outputs
+
+    out = check_output_folder("--out", args.out, inputs=[source])
+    written = ["sim.png", "metrics.json", "metrics.md"] + ([] if args.no_video else ["sim.mp4"])
+    check_outputs([("--out", out / name) for name in written], make_folders=True,
+                  inputs=[source, args.config, profile_path])
 
     from headsync.sim.playback import format_table, playback
 

@@ -338,6 +338,16 @@ def test_neutral_outside_the_range_is_refused() -> None:
                             {"pan": 1, "tilt": 1, "roll": 0.5})
 
 
+def test_a_joint_that_never_moved_is_named_as_not_moved_not_inverted() -> None:
+    # the user skipped roll: its ends read neutral, one tick apart
+    tick = 0.0015
+    with pytest.raises(InputError, match=r"joints\.roll: the joint did not move") as err:
+        compute_calibration(PROFILE, {"pan": 0.0, "tilt": 0.0, "roll": 0.2},
+                            {"pan": -1, "tilt": -1, "roll": 0.2 + tick},
+                            {"pan": 1, "tilt": 1, "roll": 0.2})
+    assert "inverted" not in str(err.value)
+
+
 def test_render_adds_missing_keys_and_keeps_everything_else(tmp_path) -> None:
     text = PROFILE_PATH.read_text().replace("zero_offset_rad = 0.0\n", "", 1)
     values = compute_calibration(PROFILE, {"pan": 0.3, "tilt": 0.0, "roll": 0.0},

@@ -436,3 +436,11 @@ def test_read_only_output_folder(files, capsys):
     finally:
         ro.chmod(0o755)
     assert not os.listdir(ro)
+
+
+def test_sim_out_that_is_a_file_is_refused_before_any_work(files, capsys) -> None:
+    plain = files["readonly"].parent / "plain.txt"
+    plain.write_text("my notes\n")
+    code, _, err = run_cli(capsys, ["sim", files["wav"], "--out", plain, "--no-video"])
+    assert_one_line_error(code, err, "--out", str(plain), "not a folder")
+    assert plain.read_text() == "my notes\n"
