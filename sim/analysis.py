@@ -10,47 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from headsync.core.head import JOINT_ORDER
-
-
-def xcorr_lag_s(reference: np.ndarray, delayed: np.ndarray, fs: float,
-                max_lag_s: float = 0.3) -> float:
-    """Delay of ``delayed`` behind ``reference`` by cross-correlation, in seconds.
-
-    Both signals are mean-removed. The reference is cut to a fixed central segment (``max_lag``
-    samples short of both ends) and slid along ``delayed``, so every lag sums the same number
-    of products: normalising a full cross-correlation by its overlap instead biases the peak
-    of slow signals (a 0.5 Hz sine read 12 ms late). The peak over lags -max_lag..max_lag is
-    refined by a parabola through its neighbours, for sub-sample resolution. A constant
-    signal has no measurable lag: 0.0.
-
-    Args:
-        reference: 1-D signal.
-        delayed: 1-D signal of the same length, expected to follow ``reference``.
-        fs: sampling rate, Hz.
-        max_lag_s: largest lag searched, seconds.
-
-    Returns:
-        Lag in seconds (positive: ``delayed`` comes later).
-    """
-    a = np.asarray(reference, dtype=float) - np.mean(reference)
-    b = np.asarray(delayed, dtype=float) - np.mean(delayed)
-    n = len(a)
-    if n != len(b):
-        raise ValueError(f"signals differ in length: {n} vs {len(b)}")
-    max_lag = min(round(max_lag_s * fs), (n - 3) // 3)
-    if max_lag < 1 or not np.any(a) or not np.any(b):
-        return 0.0
-    seg = a[max_lag: n - max_lag]
-    lags = np.arange(-max_lag, max_lag + 1)
-    corr = np.array([np.dot(seg, b[max_lag + k: n - max_lag + k]) for k in lags])
-    i = int(np.argmax(corr))
-    shift = 0.0
-    if 0 < i < len(corr) - 1:
-        y0, y1, y2 = corr[i - 1], corr[i], corr[i + 1]
-        denom = y0 - 2 * y1 + y2
-        if denom < 0:
-            shift = 0.5 * (y0 - y2) / denom
-    return float((lags[i] + shift) / fs)
+from headsync.core.servo_lag import xcorr_lag_s
 
 
 def tracking_lag_s(commanded: np.ndarray, simulated: np.ndarray, fs: float) -> float:

@@ -76,7 +76,7 @@ def test_mp4_audio_is_the_speech_at_the_same_instants(speech_run) -> None:
     # the decoded loudness envelope with the WAV's, 10 ms frames, and find their offset.
     from scipy.signal import resample_poly
 
-    from headsync.sim.analysis import xcorr_lag_s
+    from headsync.core.servo_lag import xcorr_lag_s
 
     out, audio = speech_run
     decoded, rate = mp4_audio(out / "sim.mp4")
