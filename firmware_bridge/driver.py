@@ -273,13 +273,3 @@ class DynamixelHead:
         finally:
             self.monitor.sync_stats()
             self.bus.close()
-
-    @property
-    def shutdown_safe(self) -> bool | None:
-        """Whether every servo confirmed its safe state at the last stop (None: not stopped,
-        or the sequence itself failed)."""
-        return None if self.shutdown_report is None else self.shutdown_report.safe
-
-    def shutdown_outcome(self) -> dict[str, str] | None:
-        """``{joint: outcome}`` of the last safe-state sequence, for the run summary."""
-        return None if self.shutdown_report is None else self.shutdown_report.as_dict()

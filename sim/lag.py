@@ -35,18 +35,11 @@ def chirp_targets(profile: RobotProfile, rate_hz: float) -> np.ndarray:
 def measure_lag_ms(profile: RobotProfile, config: PipelineConfig,
                    bus_delay_ticks: int | None = None) -> dict[str, float]:
     """Per joint, ms from writing a target to the simulated joint being there."""
-    from headsync.sim.backend import BUS_DELAY_TICKS, MujocoHead
+    from headsync.sim.playback import simulate
 
     rate = config.runtime.control_rate_hz
     targets = chirp_targets(profile, rate)
-    delay = BUS_DELAY_TICKS if bus_delay_ticks is None else bus_delay_ticks
-    head = MujocoHead(profile, config, initial_pose=targets[0], bus_delay_ticks=delay)
-    head.start()
-    positions = np.empty_like(targets)
-    for k, target in enumerate(targets):
-        positions[k] = head.position
-        head.write_targets(target)
-    head.stop()
+    positions, _, _ = simulate(targets, profile, config, bus_delay_ticks)
     t = np.arange(len(targets)) / rate
     return {name: 1e3 * fit_lag_s(t, targets[:, j], t, positions[:, j])
             for j, name in enumerate(JOINT_ORDER)}

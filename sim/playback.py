@@ -128,17 +128,23 @@ def targets_from_motion(motion: np.ndarray, config: PipelineConfig, profile: Rob
             "lookahead_breakdown": {"filter": lookahead} if filter_name else {}}
 
 
-def simulate(targets: np.ndarray, profile: RobotProfile, config: PipelineConfig
-             ) -> tuple[np.ndarray, int, int]:
+def simulate(targets: np.ndarray, profile: RobotProfile, config: PipelineConfig,
+             bus_delay_ticks: int | None = None) -> tuple[np.ndarray, int, int]:
     """Drive a fresh simulated head with ``targets``, one per tick.
+
+    Args:
+        bus_delay_ticks: ticks between a write and the servo acting on it; None: the
+            backend's default.
 
     Returns:
         (positions (n, 3) at the start of each tick, writes, rejected targets).
     """
-    from headsync.sim.backend import MujocoHead
+    from headsync.sim.backend import BUS_DELAY_TICKS, MujocoHead
 
     targets = np.asarray(targets, dtype=float)
-    head = MujocoHead(profile, config, initial_pose=targets[0] if len(targets) else None)
+    delay = BUS_DELAY_TICKS if bus_delay_ticks is None else bus_delay_ticks
+    head = MujocoHead(profile, config, initial_pose=targets[0] if len(targets) else None,
+                      bus_delay_ticks=delay)
     head.start()
     positions = np.empty_like(targets)
     for k, target in enumerate(targets):

@@ -100,10 +100,6 @@ def run_train(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     out = Path(args.out)
     progress = not args.no_progress and sys.stderr.isatty()
-    if args.epochs is not None and args.epochs < 1:
-        raise InputError(f"--epochs must be >= 1, got {args.epochs}")
-    if args.threads < 1:
-        raise InputError(f"--threads must be >= 1, got {args.threads}")
     if not args.synth and not args.corpus:
         raise InputError("give --corpus DIR, or --synth to generate the synthesised corpus")
     corpus = Path(args.corpus) if args.corpus else _default_corpus(out, args.quick)
