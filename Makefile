@@ -5,7 +5,8 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.setup-stamp
 DEB_PACKAGES := espeak-ng libportaudio2 pulseaudio pulseaudio-utils libasound2-plugins \
-	sox libosmesa6 libegl1 libgl1-mesa-dri
+	sox libosmesa6 libegl1 libgl1-mesa-dri \
+	flite festival festvox-kallpc16k festvox-kdlpc16k festvox-us-slt-hts
 EXTRAS := dev,sim,train
 OUT ?= out
 

@@ -26,6 +26,8 @@ names = zipfile.ZipFile(sys.argv[1]).namelist()
 need = ["headsync/config/default.toml", "headsync/config/robots/*.toml",
         "headsync/models/*.onnx", "headsync/models/*.json", "headsync/models/README.md",
         "headsync/sim/model/*.xml", "headsync/sim/assets/sample_speech.wav",
+        "headsync/sim/assets/speech/SOURCES.md", "headsync/sim/assets/speech/*.flac",
+        "headsync/models/reference/speech_coupling.json",
         "headsync/firmware_bridge/control_tables/*.json"]
 missing = [p for p in need if not fnmatch.filter(names, p)]
 # each shipped model comes with its card (models/<name>.onnx + models/<name>.json)

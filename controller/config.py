@@ -38,6 +38,8 @@ class FeatureConfig:
     n_fft: int = field(512, choices=(256, 512, 1024, 2048))
     fmin_hz: float = field(20.0, range=(0.0, 4000.0))
     fmax_hz: float = field(8000.0, range=(1000.0, 8000.0))
+    # running cepstral mean normalisation (controller.cepstral_mean); 0 = off (plain MFCC)
+    cmn_time_s: float = field(3.0, range=(0.0, 60.0))
 
 
 @dataclass(frozen=True)
@@ -132,6 +134,14 @@ class RuntimeConfig:
 
 
 @dataclass(frozen=True)
+class GestureConfig:
+    """The gesture sampler (controller.gestures): motion speech does not determine."""
+    enabled: bool = True
+    seed: int = field(0, range=(0, 2**31 - 1))
+    scale: float = field(1.0, range=(0.0, 3.0))  # 1 = the spread measured in training
+
+
+@dataclass(frozen=True)
 class PipelineConfig:
     """The whole pipeline configuration: mode and one table per stage and the runtime."""
     mode: str = field("paper", choices=MODES)
@@ -139,6 +149,7 @@ class PipelineConfig:
     features: FeatureConfig = field(default_factory=FeatureConfig)
     models: ModelsConfig = field(default_factory=ModelsConfig)
     filter: FilterConfig = field(default_factory=FilterConfig)
+    gestures: GestureConfig = field(default_factory=GestureConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
 

@@ -23,6 +23,7 @@ import math
 
 import numpy as np
 
+from headsync.controller.cepstral_mean import RunningCepstralMean
 from headsync.controller.config import FeatureConfig
 from headsync.core.rates import SAMPLE_RATE_HZ
 
@@ -135,8 +136,12 @@ class _Analysis:
         """MFCC and log energy of ``segments`` (k, win) raw samples (float64)."""
         # Written with few temporaries: in real time this runs for single frames, where
         # numpy's per-call overhead, not arithmetic, is the cost.
-        xw = segments * self.window
-        spec = np.fft.rfft(xw, n=self.cfg.n_fft, axis=1)[:, self.bin_lo:self.bin_hi]
+        k = len(segments)
+        # Windowed straight into the zero-padded FFT input: rfft(n=n_fft) would pad by
+        # copying the frames again (same zeros, same spectrum).
+        padded = np.zeros((k, self.cfg.n_fft))
+        xw = np.multiply(segments, self.window, out=padded[:, :self.win])
+        spec = np.fft.rfft(padded, axis=1)[:, self.bin_lo:self.bin_hi]
         power = np.abs(spec)
         power *= power
         mel = power @ self.mel_t
@@ -192,9 +197,15 @@ def mfcc(audio: np.ndarray, cfg: FeatureConfig | None = None) -> np.ndarray:
         cfg: feature settings; ``None`` = the defaults of config/default.toml.
 
     Returns:
-        (1 + len(audio) // hop, n_mfcc) float32, frame t centred on sample t * hop.
+        (1 + len(audio) // hop, n_mfcc) float32, frame t centred on sample t * hop; with
+        ``cfg.cmn_time_s > 0`` (the default) normalised by the running cepstral mean
+        (:mod:`headsync.controller.cepstral_mean`), else plain MFCC as librosa computes them.
     """
-    return _analysis(cfg).offline(audio)[0]
+    a = _analysis(cfg)
+    rows, energy = a.offline(audio)
+    if a.cfg.cmn_time_s > 0:
+        rows = RunningCepstralMean(a.cfg.cmn_time_s, a.cfg.n_mfcc).push(rows, energy)
+    return rows
 
 
 def log_energy(audio: np.ndarray, cfg: FeatureConfig | None = None) -> np.ndarray:
@@ -233,9 +244,13 @@ class StreamingMfcc:
         self.lookahead_ms = 1000.0 * self._a.after / SAMPLE_RATE_HZ
         self.latency_frames = math.ceil(self._a.after / self._a.hop)
         self.last_log_energy = np.zeros(0, np.float32)
+        self._cmn = (RunningCepstralMean(self.cfg.cmn_time_s, self.n_mfcc)
+                     if self.cfg.cmn_time_s > 0 else None)
         self._reset()
 
     def _reset(self) -> None:
+        if self._cmn is not None:
+            self._cmn.reset()
         # The buffer holds samples from index self._buf_start (negative = left zero padding).
         self._buf = np.zeros(self._a.before)
         self._buf_start = -self._a.before
@@ -269,6 +284,8 @@ class StreamingMfcc:
                 self._buf[first:], shape=(k, a.win),
                 strides=(a.hop * self._buf.strides[0], self._buf.strides[0]), writeable=False)
         out, self.last_log_energy = a.frames(views)
+        if self._cmn is not None:
+            out = self._cmn.push(out, self.last_log_energy)
         self._t = last_frame_exclusive
         drop = self._t * a.hop - a.before - self._buf_start
         if drop > 0:
@@ -300,7 +317,7 @@ class StreamingMfcc:
 
     def offline(self, audio: np.ndarray) -> np.ndarray:
         """The offline twin: :func:`mfcc` of a whole signal with this stage's settings."""
-        return self._a.offline(audio)[0]
+        return mfcc(audio, self.cfg)
 
 
 __all__ = ["POWER_FLOOR", "StreamingMfcc", "dct_matrix", "log_energy", "mel_filterbank", "mfcc"]

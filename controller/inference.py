@@ -62,6 +62,9 @@ class ModelCard:
     hop_frames: int = 0
     keep_start: int = 0
     keep_stop: int = 0
+    # regressor only: normalisation of the optional 4th output, the motion activity
+    # (log1p of the head's speed in deg/s); None for a regressor with 3 outputs
+    activity_norm: tuple[float, float] | None = None
     raw: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -80,7 +83,7 @@ class ModelCard:
     def output_size(self) -> int:
         """Width of one output row of the ONNX graph."""
         if self.kind == "regressor":
-            return MOTION_DIM
+            return MOTION_DIM + (self.activity_norm is not None)
         return self.window_frames * MOTION_DIM
 
 
@@ -172,9 +175,13 @@ def load_card(path: str | Path, kind: str | None = None) -> ModelCard:
         features = card.get("features", {})
         if not isinstance(features, dict):
             raise InputError(f"{path}: card key 'features' must be a table")
+        activity = None
+        if "activity_norm" in card:
+            a_mean, a_std = _norm(card, "activity_norm", 1, path)
+            activity = (float(a_mean[0]), float(a_std[0]))
         return ModelCard(**common, input_mean=in_mean, input_std=in_std, output_mean=out_mean,
                          output_std=out_std, context_past=past, context_future=future,
-                         n_mfcc=n_mfcc, features=dict(features))
+                         n_mfcc=n_mfcc, features=dict(features), activity_norm=activity)
     window = _int(card, "window_frames", path, 1, 10000)
     hop = _int(card, "hop_frames", path, 1, window)
     keep_start = _int(card, "keep_start", path, 0, window - 1)
@@ -313,6 +320,10 @@ def load_postfilter(cfg: PipelineConfig, mode: str | None = None) -> OnnxModel:
 class RegressorStage:
     """Streaming regressor: MFCC rows (n, n_mfcc) in, rotation-vector rows (n, 3) out.
 
+    A regressor whose card has ``activity_norm`` also predicts the head's motion activity
+    (its speed in deg/s, what :mod:`controller.gestures` scales its gestures by); the values
+    for the rows returned by the last ``push``/``flush`` are in :attr:`last_activity`.
+
     Frame t's input stacks MFCC frames t - past ... t + future. Start-up is defined: before
     the first frame the first MFCC frame is repeated ``past`` times, so the first output comes
     as soon as frame ``future`` has arrived. ``flush`` repeats the last frame ``future`` times
@@ -336,7 +347,14 @@ class RegressorStage:
         self._in_scale = (1.0 / card.input_std).astype(np.float32)
         self._out_mean = card.output_mean
         self._out_std = card.output_std
+        self._activity_norm = card.activity_norm
+        self.last_activity = np.zeros(0)
         self._reset()
+
+    @property
+    def predicts_activity(self) -> bool:
+        """Whether the model has the activity output (``last_activity`` is meaningful)."""
+        return self._activity_norm is not None
 
     def _reset(self) -> None:
         # Normalised frames from (next output frame - past) on; None before the first frame.
@@ -359,6 +377,7 @@ class RegressorStage:
     def _predict(self, buf: np.ndarray, count: int) -> np.ndarray:
         """Rows for the first ``count`` complete contexts of ``buf`` (normalised frames)."""
         if count <= 0:
+            self.last_activity = np.zeros(0)
             return np.empty((0, MOTION_DIM))
         # In a C-contiguous (k, n_mfcc) buffer the context of frame i is the flat run
         # buf[i : i + width], so one strided view stacks all contexts without a Python loop.
@@ -368,13 +387,17 @@ class RegressorStage:
             flat = np.ascontiguousarray(buf[: count + self.width - 1]).reshape(-1)
             stacked = np.ascontiguousarray(
                 sliding_window_view(flat, self.width * self.n_mfcc)[:: self.n_mfcc])
-        y = self.model.run(stacked)
-        return y.astype(np.float64) * self._out_std + self._out_mean
+        y = self.model.run(stacked).astype(np.float64)
+        if self._activity_norm is not None:
+            mean, std = self._activity_norm
+            self.last_activity = np.maximum(np.expm1(y[:, MOTION_DIM] * std + mean), 0.0)
+        return y[:, :MOTION_DIM] * self._out_std + self._out_mean
 
     def push(self, chunk: np.ndarray) -> np.ndarray:
         """Consume MFCC rows; return the (m, 3) rotation-vector rows now final."""
         z = self._normalise(chunk)
         if len(z) == 0:
+            self.last_activity = np.zeros(0)
             return np.empty((0, MOTION_DIM))
         if self._buf is None:
             self._buf = np.repeat(z[:1], self.past, axis=0)
@@ -391,6 +414,7 @@ class RegressorStage:
         """Edge-pad the end, return the remaining rows and reset for a new stream."""
         if self._buf is None:
             self._reset()
+            self.last_activity = np.zeros(0)
             return np.empty((0, MOTION_DIM))
         remaining = self._n_in - self._n_out
         buf = np.concatenate([self._buf, np.repeat(self._buf[-1:], self.future, axis=0)])
@@ -399,15 +423,19 @@ class RegressorStage:
         return out
 
     def offline(self, mfcc: np.ndarray) -> np.ndarray:
-        """The offline twin: rotation vectors (n, 3) for a whole MFCC array (n, n_mfcc)."""
+        """The offline twin: rotation vectors (n, 3) for a whole MFCC array (n, n_mfcc)
+        (and their activity in :attr:`last_activity`)."""
         z = self._normalise(mfcc)
         if len(z) == 0:
+            self.last_activity = np.zeros(0)
             return np.empty((0, MOTION_DIM))
         padded = np.pad(z, ((self.past, self.future), (0, 0)), mode="edge")
-        blocks = []
+        blocks, activity = [], []
         for start in range(0, len(z), OFFLINE_BLOCK_ROWS):
             stop = min(start + OFFLINE_BLOCK_ROWS, len(z))
             blocks.append(self._predict(padded[start: stop + self.width - 1], stop - start))
+            activity.append(self.last_activity)
+        self.last_activity = np.concatenate(activity)
         return np.concatenate(blocks, axis=0)
 
 

@@ -93,22 +93,28 @@ def rotvec_to_joints(rotvec: np.ndarray) -> np.ndarray:
     # `headsync predict`/`run` start. Same result as Rotation.from_rotvec(r).as_euler("YXZ")
     # to float rounding (tests/unit/test_mapping.py compares them). Unit quaternion first, with
     # the series of sin(t/2)/t near zero as scipy uses:
-    theta = np.linalg.norm(r, axis=1)
+    # (Written out for few numpy calls: the mapper runs this on every pipeline push.)
+    theta = np.sqrt(np.add.reduce(r * r, axis=1))  # np.linalg.norm(r, axis=1), same floats
+    half = 0.5 * theta
     small = theta < 1e-3
-    t2 = theta * theta
     with np.errstate(invalid="ignore", divide="ignore"):
-        scale = np.where(small, 0.5 - t2 / 48.0 + t2 * t2 / 3840.0,
-                         np.sin(0.5 * theta) / np.where(small, 1.0, theta))
+        if small.any():
+            t2 = theta * theta
+            scale = np.where(small, 0.5 - t2 / 48.0 + t2 * t2 / 3840.0,
+                             np.sin(half) / np.where(small, 1.0, theta))
+        else:
+            scale = np.sin(half) / theta
     x, y, z = (r * scale[:, None]).T
-    w = np.cos(0.5 * theta)
+    w = np.cos(half)
+    xx = x * x
     # Entries of R = R_y(pan) R_x(tilt) R_z(roll) that the decomposition reads:
     # R02 = sin(pan) cos(tilt), R22 = cos(pan) cos(tilt), R12 = -sin(tilt),
     # R10 = cos(tilt) sin(roll), R11 = cos(tilt) cos(roll).
     r02 = 2.0 * (x * z + w * y)
-    r22 = 1.0 - 2.0 * (x * x + y * y)
+    r22 = 1.0 - 2.0 * (xx + y * y)
     r12 = 2.0 * (y * z - w * x)
     r10 = 2.0 * (x * y + w * z)
-    r11 = 1.0 - 2.0 * (x * x + z * z)
+    r11 = 1.0 - 2.0 * (xx + z * z)
     cos_tilt = np.hypot(r10, r11)
     tilt = np.arctan2(-r12, cos_tilt) + 0.0  # + 0.0: no -0.0 at rest (it prints as "-0")
     pan = np.arctan2(r02, r22)
@@ -161,6 +167,16 @@ class HeadMapper:
         self.v_max = np.array([min(mapping.max_velocity_rad_s, j.max_velocity_rad_s)
                                for j in joints])
         self.a_max = float(mapping.max_acceleration_rad_s2)
+        self._a_dt = self.a_max * self.dt
+        self._joint_limits = [(float(v), float(lo), float(hi)) for v, lo, hi in
+                              zip(self.v_max, self.lo, self.hi, strict=True)]
+        # Columns (3, 1) for the limiter's tests over joints x frames.
+        self._v_max_col, self._lo_col, self._hi_col = (a[:, None] for a in
+                                                       (self.v_max, self.lo, self.hi))
+        # The largest v (v / 2a + dt) of the limiter's "near a joint limit" test for a speed
+        # within v_max: a joint farther than this from its limits cannot trigger it.
+        self._near_limit_room = self._v_max_col * (self._v_max_col * (0.5 / self.a_max)
+                                                   + self.dt)
         self.neutral_pose = np.clip(self.base, self.lo, self.hi)
         idle = mapping.idle
         self.idle_enabled = bool(idle.enabled and idle.amplitude_rad > 0)
@@ -197,50 +213,151 @@ class HeadMapper:
         """Idle offsets (n, 3) for the next n frames; advances the silence state."""
         if not self.idle_enabled:
             return np.zeros((n, 3))
-        env = np.empty(n)
-        silent, fade = self._silent, self._fade
-        need, up, down = self._silence_frames, self._fade_in_step, self._fade_out_step
-        for i in range(n):
-            if speaking[i]:
-                silent = 0
-                fade = max(0.0, fade - down)
-            else:
-                silent += 1
-                fade = min(1.0, fade + up) if silent >= need else max(0.0, fade - down)
-            env[i] = fade
-        self._silent, self._fade = silent, fade
+        env = self._envelope(speaking)
+        if not env.any():
+            # Faded out, as while speaking: zeros, as when idle is off, instead of the sway
+            # times 0 (signed zeros, which leave every target as +0.0 does: only a target
+            # of -0.0 could tell, and that takes an offset and a neutral pose of -0.0).
+            return np.zeros((n, 3))
         env = env * env * (3.0 - 2.0 * env)  # smoothstep: no kink at the start or the end
         t = (self._frame + np.arange(n))[:, None, None]
         sway = (self._idle_amp * np.sin(self._idle_omega * t + self._idle_phase)).sum(axis=2)
         return sway * env[:, None]
 
+    def _envelope(self, speaking: np.ndarray) -> np.ndarray:
+        """The idle envelope before easing (n,), 0..1; advances the silence state.
+
+        Per frame: speech resets the silence count and fades out by ``_fade_out_step``; a
+        silent frame counts, and fades in by ``_fade_in_step`` once ``_silence_frames`` have
+        passed (out before), clamped to [0, 1]. Evaluated run by run of one direction with a
+        sequential sum (``np.add.accumulate`` adds in order, as the per-frame recursion does)
+        and the clamp after it, so the values are the recursion's bit for bit: a clamped sum
+        of steps of one sign stays clamped.
+        """
+        n = len(speaking)
+        count = np.arange(1, n + 1)
+        # Silent frames counted at each frame: since the last speech frame, or continuing the
+        # count carried from the previous push when no speech came yet.
+        last_speech = np.maximum.accumulate(np.where(speaking, count, 0))
+        silent = np.where(last_speech > 0, count - last_speech, self._silent + count)
+        rising = ~speaking & (silent >= self._silence_frames)
+        env = np.empty(n)
+        fade = self._fade
+        edges = (np.flatnonzero(rising[1:] != rising[:-1]) + 1).tolist()
+        for start, stop in zip([0, *edges], [*edges, n], strict=True):
+            if rising[start]:
+                steps = np.full(stop - start + 1, self._fade_in_step)
+                steps[0] = fade
+                env[start:stop] = np.minimum(np.add.accumulate(steps)[1:], 1.0)
+            elif fade == 0.0:
+                env[start:stop] = 0.0  # the common case while speaking: nothing to fade
+            else:
+                steps = np.full(stop - start + 1, -self._fade_out_step)
+                steps[0] = fade
+                env[start:stop] = np.maximum(np.add.accumulate(steps)[1:], 0.0)
+            fade = float(env[stop - 1])
+        self._silent, self._fade = int(silent[-1]), fade
+        return env
+
+    # Tests set this False to run the per-frame limiter on every frame (the reference).
+    _vectorised = True
+
     def _limit(self, x: np.ndarray) -> np.ndarray:
-        """The rate limiter over targets x (n, 3) already inside the joint limits."""
-        out = np.empty_like(x)
-        dt, a_dt = self.dt, self.a_max * self.dt
+        """The rate limiter over targets x (n, 3) already inside the joint limits.
+
+        The limiter is a recursion, but a frame within every limit passes its target through
+        unchanged, and which frames those are follows from the targets alone as long as the
+        output has been on its targets for the two frames before (its position and speed
+        are then the targets'). So that test runs on all frames and joints at once, and only
+        the frames from a limit hit until the output is back on its targets go through the
+        per-frame recursion (:meth:`_recurse`): the same floats as running it on every frame.
+        """
+        # Joints as rows: per-joint reductions and lists run along contiguous memory.
+        xt = x.T.copy()  # (a C-ordered copy: the outputs are written into it)
+        dt = self.dt
+        prev = np.empty_like(xt)
+        prev[:, 0] = self._y
+        prev[:, 1:] = xt[:, :-1]
+        v_cmd = (xt - prev) / dt  # each frame's speed if every frame before it passed
+        if self._vectorised:
+            v_prev = np.empty_like(xt)
+            v_prev[:, 0] = self._v
+            v_prev[:, 1:] = v_cmd[:, :-1]
+            # The recursion's tests of a frame whose state is (prev, v_prev, no lag), written
+            # as "passes" so that a NaN target counts as a hit and takes the recursion's path.
+            ok = v_cmd <= v_prev + self._a_dt
+            ok &= v_cmd >= v_prev - self._a_dt
+            ok &= np.abs(v_cmd) <= self._v_max_col
+            if self._x_prev != self._y:  # a lagging output: the catch-up logic applies
+                ok[:, 0] &= np.array(self._x_prev) == np.array(self._y)
+            # The recursion's cheap "near a joint limit" test must not fire either. It cannot
+            # where the room to the limit exceeds its bound at the top speed (rounding is
+            # monotonic), so the full test runs only for a joint that came that close. (A
+            # NaN counts as close: its frames are hits already, the others get tested.)
+            far = (self._hi_col - prev.max(axis=1, keepdims=True) >= self._near_limit_room) & \
+                (prev.min(axis=1, keepdims=True) - self._lo_col >= self._near_limit_room)
+            for j in np.flatnonzero(~far).tolist():
+                vj, pj = v_cmd[j], prev[j]
+                # v (v / 2a + dt) towards hi when moving up, towards lo (|v| = -v exactly)
+                # when moving down: the recursion's expressions, float for float.
+                av = np.abs(vj)
+                reach = av * (av * (0.5 / self.a_max) + dt)
+                gap = np.where(vj > 0.0, self.hi[j] - pj, pj - self.lo[j])
+                ok[j] &= ~((vj != 0.0) & (gap < reach))
+            hit = ~ok
+        else:
+            hit = np.ones(xt.shape, bool)
+        hit_joints = hit.any(axis=1).tolist()
+        if not any(hit_joints):  # every frame of every joint passed: the last frame's state
+            self._y, self._x_prev = xt[:, -1].tolist(), xt[:, -1].tolist()
+            self._v = v_cmd[:, -1].tolist()
+            return x.copy()
+        for j in range(3):
+            if hit_joints[j]:  # the outputs replace the targets where they differ
+                self._recurse(j, xt[j], v_cmd[j].tolist(), np.flatnonzero(hit[j]).tolist())
+            else:  # every frame passed: the output is the targets
+                self._y[j] = self._x_prev[j] = float(xt[j, -1])
+                self._v[j] = float(v_cmd[j, -1])
+        return np.ascontiguousarray(xt.T)
+
+    def _recurse(self, j: int, row: np.ndarray, speeds: list[float], hits: list[int]) -> None:
+        """Joint ``j``'s outputs: the per-frame recursion from each hit until back on target.
+
+        Args:
+            j: the joint.
+            row: its targets (n,), overwritten with its outputs.
+            speeds: ``(targets[t] - targets[t - 1]) / dt`` (the first from the last output).
+            hits: the frames that may not pass, ascending; every other frame passes if the
+                output is on its targets at the frame before it.
+        """
+        targets = row.tolist()
+        y, v, xp = self._y[j], self._v[j], self._x_prev[j]
+        vmax, lo, hi = self._joint_limits[j]
+        dt, a_dt = self.dt, self._a_dt
         inv_a_dt2 = 1.0 / (self.a_max * dt * dt)
         half_inv_a = 0.5 / self.a_max
-        for j in range(3):
-            y, v, xp = self._y[j], self._v[j], self._x_prev[j]
-            vmax, lo, hi = float(self.v_max[j]), float(self.lo[j]), float(self.hi[j])
-            if self._passes(x[:, j], y, v, xp, vmax, lo, hi, a_dt, half_inv_a):
-                # The common case, vectorised: every frame within every limit, so the loop
-                # below would pass each target through unchanged (same floats, same state).
-                out[:, j] = x[:, j]
-                self._y[j], self._x_prev[j] = float(x[-1, j]), float(x[-1, j])
-                self._v[j] = float((x[-1, j] - (x[-2, j] if len(x) > 1 else y)) / dt)
-                continue
-            res = []
-            for xt in x[:, j].tolist():
+        resume = self._vectorised
+        brake, copysign = brake_speed, math.copysign
+        n = len(targets)
+        t = 0  # next frame to compute
+        for h in hits:
+            if h < t:
+                continue  # already computed by the recursion below
+            if h > t:  # frames t .. h-1 passed: the state is the last one's target
+                y = xp = targets[h - 1]
+                v = speeds[h - 1]
+            t = h
+            while t < n:
+                xt = targets[t]
                 lag = xp - y
                 v_cmd = (xt - y) / dt
                 if lag != 0.0:
                     # Catch up with a lagging output no faster than it can brake again, so
                     # a step ends without overshoot or ringing.
-                    cap = brake_speed(abs(lag), a_dt, inv_a_dt2)
+                    cap = brake(abs(lag), a_dt, inv_a_dt2)
                     catch = lag / dt
                     if abs(catch) > cap:
-                        v_cmd = (xt - xp) / dt + math.copysign(cap, lag)
+                        v_cmd = (xt - xp) / dt + copysign(cap, lag)
                 v_new = v_cmd
                 if v_new > v + a_dt:
                     v_new = v + a_dt
@@ -254,40 +371,23 @@ class HeadMapper:
                 # limit is met without an infinite deceleration. (Cheap test first: the
                 # stopping distance is below v^2 / 2a + |v| dt.)
                 if v_new > 0.0 and hi - y < v_new * (v_new * half_inv_a + dt):
-                    v_new = min(v_new, brake_speed(hi - y, a_dt, inv_a_dt2))
+                    v_new = min(v_new, brake(hi - y, a_dt, inv_a_dt2))
                 elif v_new < 0.0 and y - lo < -v_new * (-v_new * half_inv_a + dt):
-                    v_new = max(v_new, -brake_speed(y - lo, a_dt, inv_a_dt2))
+                    v_new = max(v_new, -brake(y - lo, a_dt, inv_a_dt2))
                 if v_new == v_cmd and (xt - y) / dt == v_cmd:
                     y_new = xt  # inside every limit: pass the target through exactly
                 else:
                     y_new = min(hi, max(lo, y + v_new * dt))
                     v_new = (y_new - y) / dt
-                res.append(y_new)
+                row[t] = y_new
                 y, v, xp = y_new, v_new, xt
-            out[:, j] = res
-            self._y[j], self._v[j], self._x_prev[j] = y, v, xp
-        return out
-
-    def _passes(self, xs: np.ndarray, y: float, v: float, xp: float, vmax: float, lo: float,
-                hi: float, a_dt: float, half_inv_a: float) -> bool:
-        """Would :meth:`_limit`'s loop pass every target of one joint through unchanged?"""
-        if xp != y:  # the output lags its target: the catch-up logic applies
-            return False
-        prev = np.empty_like(xs)
-        prev[0] = y
-        prev[1:] = xs[:-1]
-        v_cmd = (xs - prev) / self.dt
-        v_prev = np.empty_like(v_cmd)
-        v_prev[0] = v
-        v_prev[1:] = v_cmd[:-1]
-        if np.any(v_cmd > v_prev + a_dt) or np.any(v_cmd < v_prev - a_dt):
-            return False
-        if np.any(np.abs(v_cmd) > vmax):
-            return False
-        # The loop's cheap "near a joint limit" test must not fire on any frame.
-        up = (v_cmd > 0.0) & (hi - prev < v_cmd * (v_cmd * half_inv_a + self.dt))
-        down = (v_cmd < 0.0) & (prev - lo < -v_cmd * (-v_cmd * half_inv_a + self.dt))
-        return not (up.any() or down.any())
+                t += 1
+                if resume and y == xt and v == speeds[t - 1]:
+                    break  # back on its targets: the vectorised test holds again from t
+        if t < n:  # the frames after the last hit passed
+            y = xp = targets[-1]
+            v = speeds[-1]
+        self._y[j], self._v[j], self._x_prev[j] = y, v, xp
 
     # --- stage interface -------------------------------------------------------------------
 
@@ -314,8 +414,20 @@ class HeadMapper:
         idle = self._idle(n, flags)
         self.last_idle = idle
         self._frame += n
-        x = np.clip(self.targets(rotvec) + idle, self.lo, self.hi)
-        return self._limit(x)
+        x = self._hold_non_finite(self.targets(rotvec) + idle)
+        return self._limit(np.clip(x, self.lo, self.hi))
+
+    def _hold_non_finite(self, x: np.ndarray) -> np.ndarray:
+        """A NaN or infinite target (a broken model's frame) repeats the joint's last good
+        target (the last output before the chunk), so the head holds still, never jumps."""
+        bad = ~np.isfinite(x)
+        if not bad.any():
+            return x
+        frames = np.arange(len(x))
+        for j in np.flatnonzero(bad.any(axis=0)).tolist():
+            last_good = np.maximum.accumulate(np.where(bad[:, j], -1, frames))
+            x[:, j] = np.where(last_good >= 0, x[np.maximum(last_good, 0), j], self._y[j])
+        return x
 
     def flush(self) -> np.ndarray:
         """Nothing is held back (no look-ahead); reset for a new stream."""

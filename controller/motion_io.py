@@ -29,6 +29,11 @@ RATE_TOLERANCE = 0.02
 TIME_ROUNDING_S = 0.0011
 # Largest rotation-vector component a motion file may hold (16 turns; a head turns < 1).
 MAX_ROTATION_RAD = 100.0
+# One row as csv.writer writes it (default dialect: "\r\n" ends a row; numbers need no
+# quotes). "%" formats floats as format() does, so the text is the same as row-by-row
+# csv.writer with f-strings, at a fraction of the cost: one format over a block of rows.
+_ROW_FORMAT = "%.6f,%.9g,%.9g,%.9g\r\n"
+_WRITE_BLOCK_ROWS = 4096  # rows per format call: bounds the text held for a long array
 
 
 class MotionCsvWriter:
@@ -52,8 +57,8 @@ class MotionCsvWriter:
         self.fs = float(fs)
         self.t0 = t0
         self.rows = 0
-        self._writer = csv.writer(fh)
-        self._writer.writerow(header)
+        self._fh = fh
+        csv.writer(fh).writerow(header)
 
     def write(self, values: np.ndarray) -> None:
         """Append (n, 3) values (radians) as the next n rows.
@@ -66,11 +71,13 @@ class MotionCsvWriter:
             raise InputError(f"{self.name}: motion must have shape (n, 3), got {values.shape}")
         if not np.all(np.isfinite(values)):
             raise InputError(f"{self.name}: refusing to write NaN or inf motion")
-        times = self.t0 + (self.rows + np.arange(len(values))) / self.fs
-        self._writer.writerows([f"{t:.6f}", f"{a:.9g}", f"{b:.9g}", f"{c:.9g}"]
-                               for t, (a, b, c) in zip(times.tolist(), values.tolist(),
-                                                       strict=True))
-        self.rows += len(values)
+        for start in range(0, len(values), _WRITE_BLOCK_ROWS):
+            block = values[start:start + _WRITE_BLOCK_ROWS]
+            rows = np.empty((len(block), 4))
+            rows[:, 0] = self.t0 + (self.rows + np.arange(len(block))) / self.fs
+            rows[:, 1:] = block
+            self._fh.write((_ROW_FORMAT * len(block)) % tuple(rows.ravel().tolist()))
+            self.rows += len(block)
 
 
 @contextlib.contextmanager

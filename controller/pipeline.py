@@ -1,6 +1,7 @@
 """The whole motion pipeline: audio blocks in, joint targets out, one streaming object.
 
-    audio ─► StreamingMfcc ─► RegressorStage ─► motion filter ─► HeadMapper ─► targets
+    audio ─► StreamingMfcc ─► RegressorStage ─► motion filter ─► GestureSampler ─► HeadMapper
+                                    └──────── activity ────────────────┘
 
 Each push returns the frames that became final, with every per-frame quantity aligned on the
 same frame numbers (:class:`Frames`): the capture time of the audio sample at the frame's
@@ -38,6 +39,7 @@ from headsync.controller.audio.ingest import AudioReader, read_conditioned
 from headsync.controller.config import MODES
 from headsync.controller.features import StreamingMfcc
 from headsync.controller.filters import make_filter
+from headsync.controller.gestures import GestureParams, GestureSampler
 from headsync.controller.inference import RegressorStage, load_regressor
 from headsync.controller.mapping import HeadMapper
 from headsync.core.errors import InputError
@@ -46,13 +48,13 @@ from headsync.core.rates import FRAME_RATE_HZ, SAMPLE_RATE_HZ
 from headsync.core.resources import resolve_path
 
 if TYPE_CHECKING:
-    from headsync.controller.config import PipelineConfig
+    from headsync.controller.config import GestureConfig, PipelineConfig
     from headsync.controller.stream import Stage
     from headsync.core.profile import RobotProfile
 
 log = logging.getLogger(__name__)
 
-STAGES = ("mfcc", "regressor", "filter", "mapper")
+STAGES = ("mfcc", "regressor", "filter", "gestures", "mapper")
 # predict_wav pushes one second at a time: the same streaming code as a live run, with
 # blocks large enough that per-call overheads vanish and memory stays bounded.
 PREDICT_BLOCK_SAMPLES = SAMPLE_RATE_HZ
@@ -146,6 +148,8 @@ class Pipeline:
         regressor: the streaming regressor.
         motion_filter: any motion filter stage (``controller.filters``).
         mapper: the head mapper.
+        gestures: the gesture sampler, applied to the filtered motion (``None``: none);
+            it needs a regressor with the activity output.
         speech_threshold_db: frame log energy above which a frame counts as speech.
         mode: "paper" or "low-latency" (reported only).
         filter_name: the filter's name (reported only).
@@ -153,12 +157,17 @@ class Pipeline:
     """
 
     def __init__(self, mfcc: StreamingMfcc, regressor: RegressorStage, motion_filter: Stage,
-                 mapper: HeadMapper, *, speech_threshold_db: float = -45.0,
+                 mapper: HeadMapper, *, gestures: GestureSampler | None = None,
+                 speech_threshold_db: float = -45.0,
                  mode: str = "paper", filter_name: str = "", timing: bool = False) -> None:
         self.mfcc = mfcc
         self.regressor = regressor
         self.filter = motion_filter
         self.mapper = mapper
+        if gestures is not None and not regressor.predicts_activity:
+            raise InputError(f"{regressor.model.path}: this regressor has no activity output, "
+                             "so gestures cannot be sampled (set gestures.enabled = false)")
+        self.gestures = gestures
         self.speech_threshold_db = speech_threshold_db
         self.mode = mode
         self.filter_name = filter_name
@@ -175,6 +184,7 @@ class Pipeline:
         # Per-frame values waiting for the filter to release their frame, from _next_frame on.
         self._energy = np.zeros(0, np.float32)
         self._raw = np.zeros((0, 3))
+        self._activity = np.zeros(0)
         # Audio held back from the MFCC until the filter needs its frames (see push).
         self._audio_wait: list[np.ndarray] = []
         self._audio_waiting = 0
@@ -216,8 +226,11 @@ class Pipeline:
             x = np.where(finite, x, np.float32(0.0))
         return x
 
-    def _regress(self, mfcc_rows: np.ndarray, final: bool) -> np.ndarray:
+    def _regress(self, mfcc_rows: np.ndarray, final: bool) -> tuple[np.ndarray, np.ndarray]:
         """Push MFCC rows to the regressor, batched up to what the filter needs next.
+
+        Returns the motion rows now final and their predicted activity (empty for a
+        regressor without the activity output).
 
         A filter that says how many input frames it needs before it can release more output
         (the autoencoder: the end of its next window) gets the regressor's frames in one
@@ -227,28 +240,29 @@ class Pipeline:
         """
         need_fn = getattr(self.filter, "input_frames_needed", None)
         if need_fn is None:
-            return self.regressor.push(mfcc_rows)
+            return self.regressor.push(mfcc_rows), self.regressor.last_activity
         if len(mfcc_rows):
             self._mfcc_wait.append(mfcc_rows)
             self._mfcc_waiting += len(mfcc_rows)
         reachable = self._mfcc_pushed + self._mfcc_waiting - self.regressor.latency_frames
         if not final and reachable < need_fn():
-            return np.empty((0, 3))
+            return np.empty((0, 3)), np.zeros(0)
         rows = (np.concatenate(self._mfcc_wait) if len(self._mfcc_wait) > 1 else
                 self._mfcc_wait[0]) if self._mfcc_wait else mfcc_rows[:0]
         self._mfcc_wait, self._mfcc_waiting = [], 0
         self._mfcc_pushed += len(rows)
-        return self.regressor.push(rows)
+        return self.regressor.push(rows), self.regressor.last_activity
 
     def _motion(self, mfcc_rows: np.ndarray, energy: np.ndarray, final: bool,
                 t0: float) -> Frames:
         """Run MFCC rows through regressor, filter and mapper; assemble the frames."""
         if len(energy):
             self._energy = np.concatenate([self._energy, energy])
-        raw = self._regress(mfcc_rows, final)
+        raw, activity = self._regress(mfcc_rows, final)
         if final:
             tail = self.regressor.flush()
             raw = np.concatenate([raw, tail]) if len(tail) else raw
+            activity = np.concatenate([activity, self.regressor.last_activity])
         if self.timing:
             t0 = self._tick("regressor", t0)
         if not len(raw) and not final:
@@ -258,6 +272,8 @@ class Pipeline:
                 self._tick("filter", t0)
             return Frames.empty()
         self._raw = np.concatenate([self._raw, raw])
+        if self.gestures is not None:
+            self._activity = np.concatenate([self._activity, activity])
         filtered = self.filter.push(raw)
         if final:
             tail = self.filter.flush()
@@ -267,6 +283,14 @@ class Pipeline:
         n = len(filtered)
         energy_n, self._energy = self._energy[:n], self._energy[n:]
         raw_n, self._raw = self._raw[:n], self._raw[n:]
+        filtered = np.asarray(filtered, dtype=float)
+        if self.gestures is not None:
+            activity_n, self._activity = self._activity[:n], self._activity[n:]
+            filtered = self.gestures.push(filtered, activity_n)
+            if final:
+                self.gestures.flush()
+        if self.timing:
+            t0 = self._tick("gestures", t0)
         speaking = energy_n > self.speech_threshold_db
         targets = self.mapper.push(filtered, speaking)
         if final:
@@ -276,7 +300,7 @@ class Pipeline:
         first = self._next_frame
         self._next_frame += n
         return Frames(np.arange(first, first + n), self._clock.frame_times(first, n),
-                      energy_n, speaking, raw_n, np.asarray(filtered, dtype=float), targets)
+                      energy_n, speaking, raw_n, filtered, targets)
 
     def push(self, samples: np.ndarray, t_capture: float | None = None) -> Frames:
         """Consume one block of 16 kHz mono samples; return the frames now final.
@@ -387,10 +411,22 @@ def build_pipeline(config: PipelineConfig, mode: str | None = None, *,
         profile = load_profile(resolve_path(config.runtime.profile))
     mapper = HeadMapper(config.mapping, profile, config.runtime.control_rate_hz)
     pipeline = Pipeline(mfcc, regressor, motion_filter, mapper,
+                        gestures=make_gesture_sampler(config.gestures, regressor),
                         speech_threshold_db=config.mapping.idle.speech_threshold_db,
                         mode=mode, filter_name=method, timing=timing)
     log.debug("pipeline %s/%s: look-ahead %s", mode, method, pipeline.lookahead_breakdown())
     return pipeline
+
+
+def make_gesture_sampler(config: GestureConfig, regressor: RegressorStage
+                         ) -> GestureSampler | None:
+    """The sampler the regressor's card describes, or None (disabled, or a card without
+    gestures: a regressor trained before the activity output moves as it always did)."""
+    card = regressor.model.card.raw
+    if not config.enabled or "gestures" not in card or not regressor.predicts_activity:
+        return None
+    params = GestureParams.from_card(card["gestures"], regressor.model.card.path)
+    return GestureSampler(params, seed=config.seed, scale=config.scale)
 
 
 # --- audio files -----------------------------------------------------------------------------

@@ -53,13 +53,16 @@ def torch_forward(module, x: np.ndarray) -> np.ndarray:
 
 def write_regressor(folder: Path, name: str = "regressor", *, n_mfcc: int = 13, past: int = 3,
                     future: int = 2, hidden: int = 32, seed: int = 0,
-                    features: dict | None = None):
-    """A regressor ONNX + card; returns (onnx path, torch module, card dict)."""
+                    features: dict | None = None, activity: bool = False):
+    """A regressor ONNX + card; returns (onnx path, torch module, card dict).
+
+    ``activity=True`` adds the 4th output (motion activity) and a card ``gestures`` table.
+    """
     from headsync.controller.config import FeatureConfig
 
     folder.mkdir(parents=True, exist_ok=True)
     width = (past + 1 + future) * n_mfcc
-    module = _mlp(width, 3, hidden, seed)
+    module = _mlp(width, 4 if activity else 3, hidden, seed)
     path = folder / f"{name}.onnx"
     export(module, width, path)
     rng = np.random.default_rng(seed)
@@ -80,6 +83,11 @@ def write_regressor(folder: Path, name: str = "regressor", *, n_mfcc: int = 13, 
         "features": features, "training_data": "none (test model)", "metrics": {},
         "seed": seed, "created": "2026-01-01", "torch": "test",
     }
+    if activity:
+        card["activity_norm"] = {"mean": [1.5], "std": [0.5]}
+        card["gestures"] = {"mean_gain": [1.5, 1.2, 2.0], "drift_deg": [1.0, 1.5, 1.2], "drift_tau_s": 2.0,
+                            "gesture_deg": [0.8, 1.0, 0.6], "band_hz": [0.5, 3.0],
+                            "activity_mean": 4.0}
     path.with_suffix(".json").write_text(json.dumps(card, indent=1))
     return path, module, card
 

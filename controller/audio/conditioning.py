@@ -23,6 +23,7 @@ import time
 
 import numpy as np
 
+from headsync.core.one_pole import chunk_length, one_pole
 from headsync.core.rates import SAMPLE_RATE_HZ
 
 log = logging.getLogger(__name__)
@@ -32,24 +33,6 @@ DC_CUTOFF_HZ = 3.0
 SILENCE_DBFS = -70.0  # peak below this counts as silence (PCM16 noise floor is -96 dBFS)
 SILENCE_WARN_S = 5.0
 LOG_INTERVAL_S = 1.0
-
-
-def _chunk_length(pole: float) -> int:
-    """Samples per cumsum chunk of the one-pole recursion (``pole**-i`` stays below 4)."""
-    return max(1, int(math.log(4.0) / -math.log(pole)))
-
-
-def _one_pole(v: np.ndarray, pole: float, prev: float) -> np.ndarray:
-    """``y[n] = v[n] + pole * y[n-1]`` with ``y[-1] = prev``, chunk by chunk (see below)."""
-    n_chunk = _chunk_length(pole)
-    powers = pole ** np.arange(min(n_chunk, len(v)) + 1)
-    y = np.empty_like(v)
-    for start in range(0, len(v), n_chunk):
-        seg = v[start:start + n_chunk]
-        p = powers[:len(seg)]
-        y[start:start + len(seg)] = p * np.cumsum(seg / p) + powers[1:len(seg) + 1] * prev
-        prev = float(y[start + len(seg) - 1])
-    return y
 
 
 def dc_block_filter(x: np.ndarray, pole: float, z: float) -> tuple[np.ndarray, float]:
@@ -64,7 +47,7 @@ def dc_block_filter(x: np.ndarray, pole: float, z: float) -> tuple[np.ndarray, f
     v = np.empty_like(x)
     v[0] = x[0] + z
     np.subtract(x[1:], x[:-1], out=v[1:])
-    y = _one_pole(v, pole, 0.0)
+    y = one_pole(v, pole, 0.0)
     return y, float(-x[-1] + pole * y[-1])
 
 
@@ -83,13 +66,13 @@ def dc_block_continue(x: np.ndarray, pole: float, x_prev: float, y_prev: float
     v = np.empty_like(x)
     v[0] = x[0] - x_prev
     np.subtract(x[1:], x[:-1], out=v[1:])
-    y = _one_pole(v, pole, y_prev)
+    y = one_pole(v, pole, y_prev)
     return y, (float(x[-1]), float(y[-1]))
 
 
 def exact_block_samples(sample_rate: int = SAMPLE_RATE_HZ) -> int:
     """Block length (samples) whose multiples the conditioner processes exactly as offline."""
-    return _chunk_length(math.exp(-2.0 * math.pi * DC_CUTOFF_HZ / sample_rate))
+    return chunk_length(math.exp(-2.0 * math.pi * DC_CUTOFF_HZ / sample_rate))
 
 
 class InputConditioner:

@@ -69,6 +69,11 @@ _DATA_SIZE = re.compile(r"^data\s*:\s*(\d+)\s*\(should be (\d+)\)", re.MULTILINE
 # Frames per libsndfile read when streaming: about a second, so decoding costs one call per
 # second of audio yet holds no more than a second in memory.
 _CHUNK_S = 1.0
+# libsndfile reads 16-bit PCM as float by multiplying each sample by 2**-15 (pcm.c), so the
+# int16 samples scaled here are the same floats; libsndfile's own conversion took more than
+# half the decoding time of a 16 kHz WAV.
+_PCM16_SCALE = 1.0 / 32768.0
+_PCM16_CONTAINERS = ("WAV", "WAVEX")
 
 
 @dataclass(frozen=True)
@@ -386,6 +391,7 @@ class AudioReader:
         """
         resampler = StreamingResampler(self.info.sample_rate, self.sample_rate)
         block = max(1024, round(_CHUNK_S * self.info.sample_rate))
+        pcm16 = self.info.container in _PCM16_CONTAINERS and self.info.format == "PCM16"
         self.nonfinite = self._pending_nonfinite = 0
         read_any = False
         channel_energy = mono_energy = 0.0
@@ -398,12 +404,15 @@ class AudioReader:
                 if self._file.closed:
                     return
                 try:
-                    data = self._file.read(block, dtype="float64", always_2d=True)
+                    data = self._file.read(block, dtype="int16" if pcm16 else "float64",
+                                           always_2d=True)
                 except RuntimeError as exc:  # soundfile.LibsndfileError is one
                     raise _read_error(str(self.path), exc) from None
             if not len(data):
                 break
             read_any = True
+            if pcm16:
+                data = data * _PCM16_SCALE
             x, bad = _repair_and_downmix(data)
             if data.shape[1] > 1:
                 ch, mo = _downmix_energy(np.where(np.isfinite(data), data, 0.0) if bad

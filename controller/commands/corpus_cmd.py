@@ -14,8 +14,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("corpus", help="synthesise a talking-head corpus and check its statistics")
     csub = p.add_subparsers(dest="corpus_command", required=True, metavar="ACTION")
 
-    s = csub.add_parser("synth", help="generate speech (espeak-ng) with speech-coupled head "
-                        "motion, deterministic from a seed")
+    s = csub.add_parser("synth", help="generate speech (espeak-ng, flite, festival) with "
+                        "speech-coupled head motion, deterministic from a seed")
     s.add_argument("--out", required=True, help="output folder (a previous corpus there is "
                    "replaced; any other non-empty folder is refused)")
     s.add_argument("--minutes", type=number_in(0, 6000, low_open=True), default=60.0,

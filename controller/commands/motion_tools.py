@@ -5,6 +5,11 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import numpy as np
 
 log = logging.getLogger(__name__)
 
@@ -58,11 +63,22 @@ def register(sub: argparse._SubParsersAction) -> None:
                        "--vad) is the mean over its 5 s windows, since SPARC only compares "
                        "on equal lengths (before, a whole file was one SPARC, whose FFT "
                        "grew with the file). Memory is bounded: the motion itself (24 bytes "
-                       "a frame per file) plus a few MB.")
+                       "a frame per file) plus a few MB (and 8 bytes a frame of loudness "
+                       "with --audio). With --audio, how each motion follows that speech "
+                       "(models/reference/speech_coupling.json) is added, measured over "
+                       "the whole files whatever --vad says: the measures have their own "
+                       "speaking mask (frames within 30 dB of the clip's 95th-percentile "
+                       "level).")
     e.add_argument("reference")
     e.add_argument("prediction")
     e.add_argument("--vad", metavar="MASK.csv",
                    help="voice-activity CSV (time,speaking): evaluate speaking regions only")
+    e.add_argument("--audio", metavar="AUDIO",
+                   help="the speech both motions go with (WAV, FLAC, OGG/Opus or MP3, any "
+                   "rate): also report how each motion follows it (loudness/speed rank "
+                   "correlation, angle and 5 Hz velocity std, pause/speaking ratio, >5 Hz "
+                   "share per axis; models/reference/speech_coupling.json) and the "
+                   "correlation of their 250 ms speed envelopes, over the whole files")
     e.add_argument("--json", action="store_true", help="print JSON instead of a table")
     e.set_defaults(func=run_evaluate)
 
@@ -173,15 +189,92 @@ def run_evaluate(args: argparse.Namespace) -> int:
         raise InputError(f"{shorter}: {n} frames; evaluating needs at least "
                          f"{MIN_EVALUATE_FRAMES} (one 500 ms window of local CCA)")
     vad = read_vad_csv(args.vad)[:n] if args.vad else None
+    # the audio is read before any metric: a bad file fails fast, naming it
+    loudness = audio_frame_loudness(args.audio, n) if args.audio else None
     try:
-        result = evaluate(ref[:n], pred[:n], vad)
+        result: dict = evaluate(ref[:n], pred[:n], vad)
     except ValueError as exc:
         raise InputError(f"{args.vad or args.prediction}: {exc}") from None
+    if loudness is not None:
+        result.update(coupling_rows(loudness, ref[:n], pred[:n]))
     if args.json:
-        print(json.dumps(result, indent=2))
+        print(json.dumps(_json_safe(result), indent=2))
     else:
         width = max(len(k) for k in result)
         for k, v in result.items():
-            print(f"{k.ljust(width)}  {v:.6g}" if isinstance(v, float) else
-                  f"{k.ljust(width)}  {v}")
+            print(f"{k.ljust(width)}  {_cell(v)}")
     return 0
+
+
+def audio_frame_loudness(path: str, n_frames: int) -> np.ndarray:
+    """10 ms RMS loudness of an audio file, one value per motion frame (``n_frames``).
+
+    The file is read and conditioned as ``headsync run`` / ``predict`` read it (the streaming
+    twins of :func:`~headsync.controller.audio.ingest.read_conditioned`: decode, downmix,
+    resample to 16 kHz, condition), a second at a time, so a long file needs no more memory
+    than its loudness frames.
+
+    Raises:
+        InputError: the file is not readable audio, or its length is more than 1 s away from
+            the motion's (the motion is not for this audio).
+    """
+    from headsync.controller.audio.conditioning import InputConditioner
+    from headsync.controller.audio.ingest import AudioReader
+    from headsync.controller.metrics import stream_frame_loudness
+    from headsync.core.errors import InputError
+    from headsync.core.rates import FRAME_RATE_HZ, HOP_SAMPLES
+
+    with AudioReader(path) as reader:
+        conditioner = InputConditioner(name=reader.path.name, warn_silence=False)
+        loudness = stream_frame_loudness((conditioner.process(c) for c in reader.chunks()),
+                                         n_frames)
+    audio_frames = 1 + conditioner.samples // HOP_SAMPLES
+    if abs(audio_frames - n_frames) > FRAME_RATE_HZ:
+        raise InputError(f"{path}: {audio_frames / FRAME_RATE_HZ:.2f} s of audio, but the "
+                         f"motion is {n_frames / FRAME_RATE_HZ:.2f} s (differ by more than 1 s)")
+    return loudness
+
+
+def coupling_rows(loudness: np.ndarray, reference: np.ndarray, prediction: np.ndarray
+                  ) -> dict:
+    """The speech-coupling measures of both motions and their speed-envelope correlation.
+
+    Keys are the :func:`~headsync.controller.metrics.speech_coupling` names with
+    ``_reference`` / ``_prediction`` appended (per-axis values as [pitch, yaw, roll]), plus
+    ``speaking_share`` (of the audio) and ``speed_envelope_corr``.
+    """
+    from headsync.controller.metrics import speech_coupling_from_loudness, speed_envelope_corr
+
+    rows: dict = {}
+    for name, motion in (("reference", reference), ("prediction", prediction)):
+        c = speech_coupling_from_loudness(loudness, motion)
+        rows.setdefault("speaking_share", c["speaking_share"])
+        for key in COUPLING_KEYS:
+            rows[f"{key}_{name}"] = c[key]
+    rows["speed_envelope_corr"] = speed_envelope_corr(reference, prediction)
+    return rows
+
+
+# speech_coupling's per-clip measures, in the order evaluate prints them
+COUPLING_KEYS = ("loudness_speed_corr", "angle_std_deg", "velocity_std_deg_s",
+                 "pause_over_speaking_velocity_std", "power_share_above_5hz_percent")
+
+
+def _cell(v: object) -> str:
+    """A table cell: floats to 6 significant digits, per-axis lists as p / y / r."""
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    if isinstance(v, list):
+        return " / ".join(_cell(x) for x in v)
+    return str(v)
+
+
+def _json_safe(v: object) -> object:
+    """NaN and infinities as null: JSON has no NaN (a clip without pauses has no ratio)."""
+    if isinstance(v, dict):
+        return {k: _json_safe(x) for k, x in v.items()}
+    if isinstance(v, list):
+        return [_json_safe(x) for x in v]
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v

@@ -7,6 +7,7 @@ the CLI works without them.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import sys
@@ -45,6 +46,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="--synth corpus length")
     p.add_argument("--speakers", type=number_in(1, 500, kind=int), default=12,
                    help="--synth speakers")
+    p.add_argument("--augment", type=number_in(0, 10, kind=int), metavar="N",
+                   help="augmented copies of each training recording (noise, reverb, "
+                        "microphone colour, level, MP3; default 2, --quick 1)")
     p.add_argument("--no-study", action="store_true", help="skip Tables 1-2")
     p.add_argument("--no-report", action="store_true", help="skip evaluation and report")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -52,12 +56,31 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     r = sub.add_parser("report", help="evaluate the shipped models and write REPORT.md",
                        description="Evaluate the models in OUT on the corpus' test speakers "
-                                   "through the runtime stages and render OUT/REPORT.md.")
-    r.add_argument("--out", default="models", help="folder with the models and report_data/")
+                                   "through the runtime stages and on recorded speech (section "
+                                   "Real speech), and render OUT/REPORT.md. With "
+                                   "--real-speech-only, only print the Real speech table: how "
+                                   "the motion the models predict for real recorded speech "
+                                   "follows it, against people's numbers "
+                                   "(models/reference/speech_coupling.json).")
+    r.add_argument("--out", default=None, help="folder with the models and report_data/ "
+                   "(default models; with --real-speech-only, default the shipped models)")
     r.add_argument("--corpus", help="corpus folder for the evaluation (default: the one "
                    "recorded in OUT/report_data/training.json)")
     r.add_argument("--no-eval", action="store_true",
-                   help="only re-render from OUT/report_data/results.json")
+                   help="no corpus evaluation: re-render its sections from "
+                   "OUT/report_data/results.json (Real speech is still measured: seconds)")
+    r.add_argument("--real-speech-only", action="store_true",
+                   help="only run the models on the speech clips and print the Real speech "
+                   "table (seconds, no corpus needed); writes no report")
+    r.add_argument("--speech", metavar="DIR",
+                   help="folder of recorded speech clips for the Real speech section "
+                   "(default: the shipped sim/assets/speech/)")
+    r.add_argument("--designs", action="store_true",
+                   help="with --real-speech-only: also print the section Designs (regressor "
+                   "mean, mean + gestures, GV) on the clips, with the test-speaker half and "
+                   "the GV gain from OUT/report_data/results.json when saved (seconds more)")
+    r.add_argument("--json", metavar="FILE",
+                   help="with --real-speech-only: also write the numbers as JSON to FILE")
     r.set_defaults(func=run_report)
 
 
@@ -113,14 +136,19 @@ def run_train(args: argparse.Namespace) -> int:
         speakers = QUICK_SPEAKERS if args.quick else args.speakers
         print(f"generating corpus: {minutes:g} min, {speakers} speakers -> {corpus}")
         synth_info = _synth(corpus, minutes, speakers, args.seed, progress)
-    ds = load_dataset(corpus, progress=progress)
+    plan = (Plan.quick_plan(args.seed, args.threads) if args.quick
+            else Plan(seed=args.seed, threads=args.threads)).with_epochs(args.epochs)
+    if args.augment is not None:
+        plan = dataclasses.replace(plan, augment_copies=args.augment)
+    ds = load_dataset(corpus, progress=progress, augment_copies=plan.augment_copies,
+                      seed=args.seed)
     for p in ds.problems:
         print(f"skipped {p}")
     print(f"corpus {corpus}: {len(ds.utterances)} utterances, {ds.minutes():.1f} min "
           f"(train {ds.minutes('train'):.1f}, val {ds.minutes('val'):.1f}, "
-          f"test {ds.minutes('test'):.1f}); {len(ds.problems)} file(s) skipped")
-    plan = (Plan.quick_plan(args.seed, args.threads) if args.quick
-            else Plan(seed=args.seed, threads=args.threads)).with_epochs(args.epochs)
+          f"test {ds.minutes('test'):.1f}, with {plan.augment_copies} augmented "
+          f"cop{'y' if plan.augment_copies == 1 else 'ies'} of each training recording); "
+          f"{len(ds.problems)} file(s) skipped")
     summary = run_training(ds, out, plan, progress=progress)
     study_s = eval_s = 0.0
     if not args.quick and not args.no_study:
@@ -141,14 +169,90 @@ def run_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _evaluate_and_report(out: Path, ds, corpus: str, command: str) -> Path:
+def _evaluate_and_report(out: Path, ds, corpus: str, command: str,
+                         speech: str | None = None) -> Path:
     from headsync.models.training.evaluate import evaluate_models
     from headsync.models.training.report import write_report
 
     results = evaluate_models(ds, out)
     (out / "report_data" / "results.json").write_text(json.dumps(results) + "\n")
+    _measure_real_speech(out, speech, results)
     bench = _postfilter_timing(out / "postfilter.onnx")
     return write_report(out, command, corpus_dir=corpus, bench=bench)
+
+
+def _variance_gain(results: dict | None) -> dict:
+    """The GV design's gain and centre from saved evaluation results (empty: none saved)."""
+    if not isinstance(results, dict):
+        return {}
+    designs = results.get("designs")
+    gain = results.get("variance_gain")
+    if gain is None:
+        return {}
+    centre = designs.get("variance_centre") if isinstance(designs, dict) else None
+    return {"variance_gain": gain, "variance_centre": centre}
+
+
+def _saved_results(out: Path | None) -> dict | None:
+    """OUT/report_data/results.json (default: the shipped models'), or None if unreadable."""
+    from headsync.core.resources import package_dir
+
+    folder = Path(out) if out is not None else package_dir("models")
+    try:
+        data = json.loads((folder / "report_data" / "results.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):  # missing, not JSON, not UTF-8
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def _measure_real_speech(out: Path, speech: str | None, saved: dict | None = None) -> None:
+    """Run OUT's models on the recorded speech clips into OUT/report_data/real_speech.json.
+
+    It takes seconds and needs no corpus, so every report measures it anew, with the
+    designs of the section "Designs" (the GV design with the gain that the evaluation
+    results ``saved`` measured on the validation speakers). If it cannot run (no speech
+    folder in this install, say) the report says so instead of showing a stale file: after
+    an hour of training the rest of the report is still written.
+    """
+    from headsync.core.errors import InputError
+    from headsync.models.training.evaluate import real_speech
+    from headsync.models.training.report import REAL_SPEECH_FILE
+
+    path = out / "report_data" / REAL_SPEECH_FILE
+    try:
+        results = real_speech(speech, models_dir=out, designs=True,
+                              **_variance_gain(saved))
+    except InputError as exc:
+        log.warning("real speech not measured: %s", exc)
+        path.unlink(missing_ok=True)
+        return
+    path.write_text(json.dumps(results) + "\n")
+
+
+def run_real_speech_only(args: argparse.Namespace) -> int:
+    """``headsync report --real-speech-only``: print the Real speech table of the models."""
+    from headsync.core.errors import InputError
+    from headsync.core.files import check_outputs, write_text_atomically
+    from headsync.models.training.evaluate import real_speech
+    from headsync.models.training.report import designs_section, real_speech_section
+
+    if args.no_eval or args.corpus:
+        raise InputError("--real-speech-only runs no corpus evaluation: drop "
+                         + ("--no-eval" if args.no_eval else "--corpus"))
+    if args.json:
+        check_outputs([("--json", args.json)], inputs=[args.speech], make_folders=True)
+    if args.out is not None and not Path(args.out).is_dir():
+        raise InputError(f"--out {args.out}: no such folder of models")
+    saved = _saved_results(args.out) if args.designs else None
+    results = real_speech(args.speech, models_dir=args.out, designs=args.designs,
+                          **_variance_gain(saved))
+    if args.json:
+        write_text_atomically(args.json, json.dumps(results, indent=1) + "\n")
+    print(real_speech_section(results))
+    if args.designs:
+        print()
+        print(designs_section(saved.get("designs") if saved else None, results))
+    return 0
 
 
 def _postfilter_timing(path: Path, repeats: int = 300) -> dict:
@@ -191,16 +295,25 @@ def run_report(args: argparse.Namespace) -> int:
     """``headsync report``: evaluate the shipped models and write REPORT.md."""
     from headsync.core.errors import InputError
     from headsync.core.files import check_output_folder, check_outputs
-    from headsync.models.training.report import write_report
+    from headsync.models.training.evaluate import speech_clips
+    from headsync.models.training.report import REAL_SPEECH_FILE, write_report
 
-    out = Path(args.out)
+    if args.real_speech_only:
+        return run_real_speech_only(args)
+    if args.json or args.designs:
+        raise InputError(f"{'--json' if args.json else '--designs'} is for "
+                         "--real-speech-only (the full report writes OUT/report_data/ and "
+                         "its section Designs)")
+    out = Path(args.out or "models")
     data = out / "report_data"
     # REPORT.md and the results are written after the evaluation: refuse a bad --out first
-    check_output_folder("--out", out, inputs=[args.corpus])
+    check_output_folder("--out", out, inputs=[args.corpus, args.speech])
     if out.is_dir():
         check_outputs([("--out", out / "REPORT.md")]
+                      + ([("--out", data / REAL_SPEECH_FILE)] if data.is_dir() else [])
                       + ([("--out", data / "results.json")] if data.is_dir() and
                          not args.no_eval else []))
+    speech_clips(args.speech)  # a bad --speech fails now, not after the evaluation
     command = "headsync " + " ".join(sys.argv[1:]) if sys.argv[0].endswith("headsync") \
         else f"headsync report --out {out}"
     corpus = args.corpus
@@ -218,11 +331,12 @@ def run_report(args: argparse.Namespace) -> int:
         from headsync.models.training.train import load_dataset
 
         ds = load_dataset(corpus, progress=sys.stderr.isatty())
-        path = _evaluate_and_report(out, ds, corpus, command)
+        path = _evaluate_and_report(out, ds, corpus, command, args.speech)
     else:
         if not (data / "results.json").exists():
             raise InputError(f"{data / 'results.json'}: no saved results; run without "
                              "--no-eval")
+        _measure_real_speech(out, args.speech, _saved_results(out))
         bench = _postfilter_timing(out / "postfilter.onnx")
         path = write_report(out, command, corpus_dir=corpus, bench=bench)
     print(f"wrote {path}")

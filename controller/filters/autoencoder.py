@@ -37,6 +37,9 @@ if TYPE_CHECKING:
 WEIGHT_FLOOR = 1e-3
 # Offline work in blocks of windows bounds memory on long inputs; results do not depend on it.
 _OFFLINE_BLOCK_WINDOWS = 4096
+# Frames of overlap-add sums allocated at once while streaming (zeros past the frames in use
+# are never read: a frame is released only once all its windows are in).
+_ACC_RESERVE_FRAMES = 64
 
 
 def overlap_weights(keep_rows: int) -> np.ndarray:
@@ -65,6 +68,7 @@ class AutoencoderFilter:
         self.keep_stop = card.keep_stop
         self.latency_frames = self.window - 1 - self.keep_start
         self.weights = overlap_weights(self.keep_stop - self.keep_start)
+        self._weight_col = self.weights[:, None]
         # First window whose kept rows reach frame 0: k*hop + keep_stop - 1 >= 0.
         self._k_first = -((self.keep_stop - 1) // self.hop)
         self._in_mean = card.input_mean.astype(np.float32)
@@ -95,12 +99,40 @@ class AutoencoderFilter:
 
         ``frames`` are normalised rows starting at the first window's first frame.
         """
-        flat = np.ascontiguousarray(frames).reshape(-1)
-        # Window k is the flat run of W*3 values starting at row k*hop: one strided view.
-        windows = sliding_window_view(flat, self.window * MOTION_DIM)[:: self.hop * MOTION_DIM]
-        y = self.model.run(np.ascontiguousarray(windows[:count]))
+        width = self.window * MOTION_DIM
+        if count == 1:
+            # The live low-latency case (one window per 20 ms push): a plain slice, no
+            # strided view to build.
+            x = np.ascontiguousarray(frames[: self.window]).reshape(1, width)
+        else:
+            flat = np.ascontiguousarray(frames).reshape(-1)
+            # Window k is the flat run of W*3 values starting at row k*hop: one strided view.
+            windows = sliding_window_view(flat, width)[:: self.hop * MOTION_DIM]
+            x = np.ascontiguousarray(windows[:count])
+        y = self.model.run(x)
         y = y.reshape(count, self.window, MOTION_DIM)[:, self.keep_start:self.keep_stop]
         return y.astype(np.float64) * self._out_std + self._out_mean
+
+    def _accumulate(self, num: np.ndarray, den: np.ndarray, start: int,
+                    kept: np.ndarray) -> None:
+        """Add the weighted kept rows of consecutive windows into the overlap-add sums.
+
+        ``start`` is the index in ``num``/``den`` of the first window's first kept row;
+        window m's kept rows land on ``start + m * hop ...``. Few windows (the live case: one
+        per push) are added one contiguous block each; many (offline, 1 s pushes) one
+        strided slice per kept row, so the Python loop is never longer than L.
+        """
+        count, keep_len = len(kept), len(self.weights)
+        if count <= keep_len:
+            for m in range(count):
+                s0 = start + m * self.hop
+                num[s0:s0 + keep_len] += kept[m] * self._weight_col
+                den[s0:s0 + keep_len] += self.weights
+            return
+        for i, w in enumerate(self.weights):
+            sl = slice(start + i, start + i + count * self.hop, self.hop)
+            num[sl] += w * kept[:, i]
+            den[sl] += w
 
     # --- streaming -------------------------------------------------------------------------
 
@@ -110,11 +142,13 @@ class AutoencoderFilter:
         self._next_k = self._k_first
         self._n_in = 0
         self._n_out = 0
-        # Overlap-add sums for frames self._n_out, self._n_out + 1, ...
+        # Overlap-add sums for frames self._acc_start, self._acc_start + 1, ...: from the
+        # first window's first kept row (before frame 0 at the start: those rows only pad).
+        self._acc_start = self._k_first * self.hop + self.keep_start
         self._num = np.zeros((0, MOTION_DIM))
         self._den = np.zeros(0)
 
-    def _add_windows(self, k_stop: int, n_total: int | None) -> None:
+    def _add_windows(self, k_stop: int) -> None:
         """Reconstruct windows ``_next_k .. k_stop - 1`` and add their kept rows."""
         count = k_stop - self._next_k
         if count <= 0:
@@ -124,29 +158,26 @@ class AutoencoderFilter:
         first = self._next_k * self.hop - self._buf_start
         span = (count - 1) * self.hop + self.window
         kept = self._reconstruct(self._buf[first: first + span], count)
-        keep_len = self.keep_stop - self.keep_start
-        frames = (self._next_k + np.arange(count))[:, None] * self.hop + self.keep_start \
-            + np.arange(keep_len)[None, :]
-        upper = frames.max() + 1 if n_total is None else n_total
-        valid = (frames >= 0) & (frames < upper)
-        grow = upper - self._n_out - len(self._den)
+        start = self._next_k * self.hop + self.keep_start - self._acc_start
+        grow = start + (count - 1) * self.hop + len(self.weights) - len(self._den)
         if grow > 0:
+            # Room for a while ahead: a live run adds one window per push, and re-allocating
+            # the sums at every push cost as much as the rest of the bookkeeping.
+            grow = max(grow, _ACC_RESERVE_FRAMES)
             self._num = np.concatenate([self._num, np.zeros((grow, MOTION_DIM))])
             self._den = np.concatenate([self._den, np.zeros(grow)])
-        idx = frames[valid] - self._n_out
-        w = np.broadcast_to(self.weights, frames.shape)[valid]
-        np.add.at(self._num, idx, kept[valid] * w[:, None])
-        np.add.at(self._den, idx, w)
+        self._accumulate(self._num, self._den, start, kept)
         self._next_k = k_stop
 
     def _emit(self, stop: int) -> np.ndarray:
-        count = stop - self._n_out
-        if count <= 0:
+        """Release frames ``_n_out .. stop - 1`` (all contributions added) and forget them."""
+        if stop <= self._n_out:
             return np.empty((0, MOTION_DIM))
-        out = self._num[:count] / self._den[:count, None]
-        self._num = self._num[count:]
-        self._den = self._den[count:]
-        self._n_out = stop
+        lo, hi = self._n_out - self._acc_start, stop - self._acc_start
+        out = self._num[lo:hi] / self._den[lo:hi, None]
+        self._num = self._num[hi:]
+        self._den = self._den[hi:]
+        self._acc_start = self._n_out = stop
         # Rows before the next window's first frame are never needed again.
         drop = self._next_k * self.hop - self._buf_start
         if drop > 0:
@@ -170,15 +201,14 @@ class AutoencoderFilter:
         if self._buf is None:
             # Edge padding at the start: frames before 0 repeat frame 0.
             self._buf_start = min(0, self._k_first * self.hop)
-            self._buf = np.repeat(z[:1], -self._buf_start, axis=0)
-        self._buf = np.concatenate([self._buf, z], axis=0)
+            self._buf = np.concatenate([np.repeat(z[:1], -self._buf_start, axis=0), z])
+        else:
+            self._buf = np.concatenate([self._buf, z], axis=0)
         self._n_in += len(z)
         # Window k is complete once its last frame k*hop + W - 1 has arrived.
-        k_stop = (self._n_in - self.window) // self.hop + 1
-        self._add_windows(k_stop, None)
+        self._add_windows((self._n_in - self.window) // self.hop + 1)
         # Frames before the next window's first kept row get no more contributions.
-        final = min(self._n_in, self._next_k * self.hop + self.keep_start)
-        return self._emit(final)
+        return self._emit(min(self._n_in, self._next_k * self.hop + self.keep_start))
 
     def flush(self) -> np.ndarray:
         """Edge-pad the end, return the remaining rows and reset for a new stream."""
@@ -192,7 +222,7 @@ class AutoencoderFilter:
         if need > len(self._buf):
             pad = np.repeat(self._buf[-1:], need - len(self._buf), axis=0)
             self._buf = np.concatenate([self._buf, pad], axis=0)
-        self._add_windows(k_stop, n)
+        self._add_windows(k_stop)
         out = self._emit(n)
         self._reset()
         return out
@@ -218,11 +248,7 @@ class AutoencoderFilter:
         for b in range(0, k1 - k0, _OFFLINE_BLOCK_WINDOWS):
             count = min(_OFFLINE_BLOCK_WINDOWS, k1 - k0 - b)
             kept = self._reconstruct(padded[b * self.hop:], count)
-            for i in range(keep_len):
-                # Row i of windows b, b+1, ... lands on frames hop apart: one strided slice.
-                sl = slice(b * self.hop + i, b * self.hop + i + count * self.hop, self.hop)
-                num[sl] += self.weights[i] * kept[:, i]
-                den[sl] += self.weights[i]
+            self._accumulate(num, den, b * self.hop, kept)
         start = -base
         return num[start:start + n] / den[start:start + n, None]
 

@@ -4,6 +4,10 @@ All three are a kernel over ``left`` past and ``right`` future frames with the s
 extended by repeating its first and last frame (scipy's ``mode="nearest"``). The streaming
 form keeps the last ``left + right`` frames and emits frame t once frame t + right arrived,
 so its look-ahead is ``right`` frames; the offline form pads the whole array the same way.
+
+:func:`edge_normalised_gaussian_matrix` is the Gaussian smoother confined to one window (the
+fixed low-pass part of the autoencoder post-filter's low-pass design, built into its ONNX
+graph); away from the window's edges its rows are the kernel of :func:`gaussian`.
 """
 
 from __future__ import annotations
@@ -91,3 +95,21 @@ def savitzky_golay(window: int, order: int) -> FirFilter:
 
     return FirFilter(savgol_coeffs(window, order, use="dot"), window // 2,
                      f"savgol(window={window}, order={order})")
+
+
+def edge_normalised_gaussian_matrix(window: int, sigma: float) -> np.ndarray:
+    """(window, window) Gaussian smoother whose rows sum to 1 inside the window.
+
+    Row i weighs frame j by ``exp(-(i - j)^2 / 2 sigma^2)``, normalised over the window only:
+    near the window's ends the average becomes one-sided instead of reaching for padding,
+    which is what a low-latency layout keeping the window's last rows needs. Rows at least
+    ``round(4 sigma)`` frames from both ends equal :func:`gaussian`'s kernel (to its
+    truncation).
+    """
+    if window < 1:
+        raise ValueError(f"window must be >= 1, got {window}")
+    if sigma <= 0:
+        raise ValueError(f"Gaussian sigma must be > 0, got {sigma}")
+    t = np.arange(window, dtype=float)
+    g = np.exp(-0.5 * ((t[:, None] - t[None, :]) / sigma) ** 2)
+    return g / g.sum(axis=1, keepdims=True)

@@ -28,15 +28,22 @@ from pathlib import Path
 import numpy as np
 
 from headsync.controller.motion_io import write_motion_csv
-from headsync.core.errors import InputError
+from headsync.core.errors import InputError, RuntimeFailure
 from headsync.core.files import write_text_atomically
 from headsync.core.rates import FRAME_RATE_HZ, SAMPLE_RATE_HZ
 from headsync.models.corpus import motion, prosody, synth
-from headsync.models.corpus.speakers import SpeakerStyle, make_speakers, make_splits
+from headsync.models.corpus.speakers import (
+    ESPEAK_NG,
+    FESTIVAL,
+    FLITE,
+    SpeakerStyle,
+    make_speakers,
+    make_splits,
+)
 
 log = logging.getLogger(__name__)
 
-GENERATOR_VERSION = "3.0"
+GENERATOR_VERSION = "4.0"
 UTT_SECONDS = (30.0, 60.0)  # file lengths, a little shorter than the paper's 5-minute files
 MIN_UTT_S = 6.0
 
@@ -135,15 +142,33 @@ def read_vad_csv(path: str | Path) -> np.ndarray:
     return np.asarray(values, dtype=bool)
 
 
-def espeak_version() -> str:
-    """The espeak-ng version string (recorded in corpus.json)."""
+def _version(cmd: list[str], name: str) -> str:
+    """``name`` and the first version number ``cmd`` prints, or ``name missing``."""
     try:
-        out = subprocess.run([synth.ESPEAK, "--version"], capture_output=True, text=True,
-                             check=False).stdout
+        proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
     except FileNotFoundError:
-        return "espeak-ng missing"
-    m = re.search(r"(\d+\.\d+(\.\d+)?)", out)
-    return f"espeak-ng {m.group(1)}" if m else "espeak-ng"
+        return f"{name} missing"
+    m = re.search(r"(\d+\.\d+(\.\d+)?)", proc.stdout + proc.stderr)
+    return f"{name} {m.group(1)}" if m else name
+
+
+def engine_versions(engines: set[str]) -> str:
+    """Versions of the speech engines a corpus uses, e.g. ``espeak-ng 1.51, flite 2.2``."""
+    commands = {ESPEAK_NG: [synth.ESPEAK, "--version"], FLITE: [FLITE, "--version"],
+                FESTIVAL: [FESTIVAL, "--version"]}
+    return ", ".join(_version(commands[e], e) for e in sorted(engines))
+
+
+def _require_engines(speakers: list[SpeakerStyle]) -> None:
+    """Fail before any work when a speaker's engine is not installed.
+
+    Raises:
+        RuntimeFailure: naming the Debian packages to install.
+    """
+    missing = synth.missing_engines({s.engine for s in speakers})
+    if missing:
+        raise RuntimeFailure(f"the corpus speakers need speech engines that are not "
+                             f"installed (Debian: apt-get install {' '.join(missing)})")
 
 
 def _prepare_out(out: Path) -> None:
@@ -167,7 +192,7 @@ def generate_corpus(out: str | Path, minutes: float = 60.0, n_speakers: int = 12
     Args:
         out: output folder (created; a previous generated corpus in it is replaced).
         minutes: total audio to generate, at least this much.
-        n_speakers: number of speakers (1..77 distinct voices).
+        n_speakers: number of speakers (1..77; espeak-ng, flite and festival voices).
         seed: the corpus seed; same seed, same files.
         jobs: worker processes.
         name: corpus name in corpus.json (default: the folder name).
@@ -178,6 +203,7 @@ def generate_corpus(out: str | Path, minutes: float = 60.0, n_speakers: int = 12
 
     Raises:
         InputError: bad arguments or an output folder that is not a generated corpus.
+        RuntimeFailure: a speech engine the speakers need is not installed.
     """
     if minutes <= 0:
         raise InputError(f"--minutes must be > 0, got {minutes}")
@@ -185,14 +211,11 @@ def generate_corpus(out: str | Path, minutes: float = 60.0, n_speakers: int = 12
         raise InputError(f"--speakers must be in 1..77, got {n_speakers}")
     if jobs < 1:
         raise InputError(f"--jobs must be >= 1, got {jobs}")
-    if not synth.espeak_available():
-        from headsync.core.errors import RuntimeFailure
-
-        raise RuntimeFailure("espeak-ng is not installed (Debian: apt-get install espeak-ng)")
+    speakers = make_speakers(n_speakers, seed)
+    _require_engines(speakers)
     t0 = time.perf_counter()
     out = Path(out)
     _prepare_out(out)
-    speakers = make_speakers(n_speakers, seed)
     tasks = plan(minutes, speakers, seed, out)
     # Longest first, so the last task to finish is short and both workers stay busy.
     order = sorted(range(len(tasks)), key=lambda i: -tasks[i].target_s)
@@ -218,7 +241,8 @@ def generate_corpus(out: str | Path, minutes: float = 60.0, n_speakers: int = 12
     meta = {
         "name": name or out.name,
         "seed": seed,
-        "generator": f"headsync models.corpus {GENERATOR_VERSION} ({espeak_version()})",
+        "generator": f"headsync models.corpus {GENERATOR_VERSION} "
+                     f"({engine_versions({sp.engine for sp in speakers})})",
         "sample_rate_hz": SAMPLE_RATE_HZ,
         "frame_rate_hz": FRAME_RATE_HZ,
         "minutes": round(total_s / 60.0, 3),

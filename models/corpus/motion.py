@@ -1,21 +1,27 @@
 """Head motion for a synthesised utterance: speech-locked gestures plus unlocked motion.
 
+Calibrated against how people's heads follow their own speech
+(models/reference/speech_coupling.json: per clip, angle std 1.8/3.0/3.1 deg and 5 Hz
+low-passed velocity std 8/13/7 deg/s for pitch/yaw/roll, block loudness/speed Spearman
++0.27, pauses nearly as lively as speech: velocity std ratio 0.96/0.83/0.84).
+
 Locked to the audio (what a regressor on MFCCs can learn):
-- nods (pitch) on pitch accents: 1-6 deg, 250-600 ms, minimum-jerk down-and-back shapes,
+- nods (pitch) on pitch accents: 0.5-4 deg, 250-600 ms, minimum-jerk down-and-back shapes,
   often with a small rebound, apex leading or lagging the accent by up to 100 ms; each nod
   carries a little roll and yaw (cross-axis coupling);
 - small pitch bobs on unaccented syllable nuclei;
 - posture shifts (yaw turns, roll tilts) at phrase starts and yaw shakes at phrase ends;
-- activity that follows the voice: calmer in pauses, occasional small nods while listening;
-- a slow posture that follows the voice: the head rises as the voice gets louder and
-  settles back in pauses, turns with the timbre and tilts with the loudness slope and F0
-  (head motion and F0 are strongly correlated in Yehia, Kuratate & Vatikiotis-Bateson 2002).
-  It is the largest speech-locked share of the slow motion: a person's slow head motion is
-  not all drift.
+- movement in pauses: listening nods, glances aside and back, posture shifts;
+- a slow posture that follows the voice within speech: the head rises on the louder
+  stretches, turns with the timbre and tilts with the loudness slope and F0 (head motion
+  and F0 are strongly correlated in Yehia, Kuratate & Vatikiotis-Bateson 2002). The drives
+  are taken about their mean over speech and are 0 in pauses, and the gestures are
+  balanced the same way (``_speaking_pose``), so the head holds no different pose in
+  pauses than in speech.
 
 Not locked (what no regressor can predict, and a post-filter must not remove):
 - slow drift per axis (an Ornstein-Uhlenbeck process, smoothed to be differentiable),
-- breathing-rate sway, and a little band-limited micro-motion.
+- breathing-rate sway, a little 1.5-5 Hz micro-motion and a fainter 5-9 Hz tremor.
 
 Angles are built in degrees and returned in radians as (n, 3) rotation vectors (x pitch,
 y yaw, z roll) at 100 Hz. Everything comes from the Generator passed in.
@@ -32,9 +38,16 @@ from headsync.models.corpus.prosody import Prosody
 from headsync.models.corpus.speakers import SpeakerStyle
 
 FS = float(FRAME_RATE_HZ)
-NOD_DEG = (1.0, 6.0)      # nod amplitude range
+NOD_DEG = (0.5, 4.0)      # nod amplitude range
 NOD_S = (0.25, 0.6)       # nod duration range
 MAX_LEAD_S = 0.1          # gestures lead or lag their accent by at most this
+# std (pitch, yaw, roll) of the faint 5-9 Hz tremor: people's heads keep about 0.6 % of
+# their pitch and yaw angle power (0.3 % of roll) above 5 Hz (speech_coupling reference)
+TREMOR_DEG = (0.05, 0.12, 0.04)
+LISTEN_MIN_S = 0.6  # pauses at least this long get listening nods and shifts
+PAUSE_KINDS = (0.45, 0.3, 0.25)  # shares of pause nods, glances and posture shifts
+PAUSE_STEP_S = (0.3, 0.8)  # time from one pause movement to the next
+MICRO_AXES = (0.8, 1.0, 0.7)  # roll micro-motion is fainter (less roll power above 5 Hz)
 
 
 def min_jerk(u: np.ndarray) -> np.ndarray:
@@ -100,12 +113,49 @@ def _activity(prosody: Prosody, pause_activity: float) -> np.ndarray:
     return np.convolve(np.pad(act, 15, mode="edge"), k, mode="valid")
 
 
+SPEAKING_DB = 30.0  # frames within this of the file's 95th-percentile level are speaking
+
+
+def speaking(prosody: Prosody) -> np.ndarray:
+    """Frames that are speaking as the people's reference counts them (bool, per frame).
+
+    Frames within ``SPEAKING_DB`` of the file's 95th-percentile level (the definition of
+    ``speech_coupling.json``): the gaps between words, which ``prosody.active`` bridges, are
+    not speaking. The speech-locked pose is balanced over this mask, so that it holds no
+    offset between speaking and the rest however short the pauses.
+    """
+    level = prosody.loudness_db
+    return level > np.percentile(level, 95) - SPEAKING_DB
+
+
+def _speaking_pose(gestures: np.ndarray, prosody: Prosody) -> np.ndarray:
+    """The pose shift (n, 3) that gives speech-locked tracks the same mean in speech and pauses.
+
+    Emphasis gestures go one way (nods down, a speaker's turns and tilts to their side) and
+    come mostly while speaking, listening nods only in pauses; left alone they would hold
+    the head lower (or turned) in speech than in pauses. People gesture about their resting
+    pose instead, so the speaking pose sits a little the other way: the returned shift
+    follows the smoothed :func:`speaking` mask (300 ms) and is subtracted from the tracks
+    (gestures and voice-following posture).
+    """
+    active = speaking(prosody)
+    step = _centred_mean(active.astype(float), 0.3)
+    if active.all() or not active.any():
+        return np.zeros_like(gestures)
+    gap = gestures[active].mean(axis=0) - gestures[~active].mean(axis=0)
+    step_gap = float(step[active].mean() - step[~active].mean())
+    return step[:, None] * (gap / max(step_gap, 1e-6))[None, :]
+
+
 VOICE_SMOOTH_S = 0.5  # the voice-following posture averages the voice over +-250 ms
+# the posture follows the voice more slowly than the drives change (pitch, yaw, roll): the
+# fast share of pitch is the nods', and a quick roll would move roll faster than people do
+VOICE_AXIS_SMOOTH_S = (0.6, 0.6, 1.2)
 VOICE_FLOOR_DB = 30.0  # loudness below the utterance's speech level that counts as silence
-# Typical std of each drive over a corpus file (loudness 0..1, F0 semitones, timbre dB,
-# loudness slope 1/s): a speaker's follow coefficients are in degrees per typical std, so
-# livelier speech moves the head more.
-DRIVE_STD = np.array([0.37, 1.6, 1.5, 1.0])
+# Typical std of each drive over a corpus file (loudness on a 0..1 scale about its speech
+# mean, F0 semitones, timbre dB, loudness slope 1/s): a speaker's follow coefficients are in
+# degrees per typical std, so livelier speech moves the head more.
+DRIVE_STD = np.array([0.071, 1.45, 1.59, 0.34])
 
 
 def _centred_mean(x: np.ndarray, seconds: float) -> np.ndarray:
@@ -115,16 +165,30 @@ def _centred_mean(x: np.ndarray, seconds: float) -> np.ndarray:
     return np.convolve(np.pad(x, h, mode="edge"), k, mode="valid")
 
 
+def _about_speech(x: np.ndarray, active: np.ndarray) -> np.ndarray:
+    """``x`` about its mean over the speech frames, 0 in pauses.
+
+    A voice-following posture built from such drives is, on average, the same pose in
+    speech and in pauses: people do not hold their head higher (or turned) while they talk
+    than while they pause, and a step between the two would teach a regressor to move the
+    head whenever speech stops rather than with what is said.
+    """
+    if not active.any():
+        return np.zeros(len(x))
+    return np.where(active, x - float(np.mean(x[active])), 0.0)
+
+
 def voice_drive(prosody: Prosody) -> np.ndarray:
     """Slow tracks of the voice that the voice-following posture is built from.
 
     Returns:
-        (n, 4) drives in units of their typical std (``DRIVE_STD``): loudness (0 in silence,
-        about 1 at the utterance's speech level, mean removed), F0 in semitones about the
-        utterance's median, the vowel-band share of the energy in dB about its median (what
-        is being said: open vowels against consonants), and the slope of the loudness
-        (rising into a phrase, falling out of it). F0 and timbre are 0 outside speech. All
-        are averaged over a centred 500 ms Hann window, so the audio within a regressor's
+        (n, 4) drives in units of their typical std (``DRIVE_STD``): loudness relative to
+        the utterance's speech level, F0 in semitones, the vowel-band share of the energy in
+        dB (what is being said: open vowels against consonants), and the slope of the
+        loudness (rising into a stressed stretch, falling out of it). The first three are
+        taken about their mean over speech and are 0 in pauses (``_about_speech``), so they
+        follow what is said inside phrases without a pose step at every pause. All are
+        averaged over a centred 500 ms Hann window, so the audio within a regressor's
         +-250 ms context determines them, and they are nearly uncorrelated at zero lag, so
         each axis can follow its own mix.
     """
@@ -139,14 +203,13 @@ def voice_drive(prosody: Prosody) -> np.ndarray:
     if voiced.sum() > 1:
         st = 12.0 * np.log2(f0[voiced] / np.median(f0[voiced]))
         semis = np.interp(np.arange(len(f0)), np.flatnonzero(voiced), np.clip(st, -8, 8))
-        semis *= _activity(prosody, 0.0)
-    balance = prosody.band_db - level
-    timbre = np.zeros(len(level))
-    if active.any():
-        timbre = np.where(active, np.clip(balance - np.median(balance[active]), -10, 10), 0.0)
-    loud, semis, timbre = (_centred_mean(x, VOICE_SMOOTH_S) for x in (loud, semis, timbre))
+    # outliers (a fricative's band share) are clipped so that one frame cannot swing the head
+    timbre = np.clip(_about_speech(prosody.band_db - level, speaking(prosody)), -10.0, 10.0)
+    talking = speaking(prosody)
+    loud, semis, timbre = (_centred_mean(_about_speech(x, talking), VOICE_SMOOTH_S)
+                           for x in (loud, semis, timbre))
     slope = _centred_mean(np.gradient(loud) * FS, VOICE_SMOOTH_S)
-    drives = np.stack([loud - loud.mean(), semis, timbre, slope], axis=1)
+    drives = np.stack([loud, semis, timbre, slope], axis=1)
     return drives / DRIVE_STD
 
 
@@ -291,40 +354,61 @@ def generate_motion(prosody: Prosody, style: SpeakerStyle, rng: np.random.Genera
             axis = int(rng.choice(3, p=weights))
             posture.shift(axis, b + 0.3 * FS, shift_dur(), scale=0.5)
 
-    # --- listening: occasional slow nods and small shifts in long pauses -------------------
-    for a, b in _pauses(prosody, min_s=1.2):
-        t = a + rng.uniform(0.3, 1.0) * FS
-        while t < b - 0.5 * FS:
-            if rng.random() < 0.6:
-                amp = rng.uniform(1.0, 2.6) * ex * wp
-                dur = rng.uniform(0.35, 0.7)
-                i0, bb = bump(n, t, 0.45 * dur, 0.55 * dur)
-                _add(deg[:, 0], i0, bb, amp)
-            else:
+    # --- pauses: nods, glances and shifts (people move about as much when they pause) -----
+    for a, b in _pauses(prosody, min_s=LISTEN_MIN_S):
+        t = a + rng.uniform(0.15, 0.5) * FS
+        while t < b - 0.3 * FS:
+            kind = rng.choice(3, p=PAUSE_KINDS)
+            if kind == 2:
                 posture.shift(int(rng.choice(3, p=weights)), t, shift_dur(),
                               scale=style.pause_activity)
-            t += rng.uniform(0.5, 1.4) * FS
-    deg += posture.track
+            else:
+                _pause_gesture(deg, int(t), int(kind), style, rng)
+            t += rng.uniform(*PAUSE_STEP_S) * FS
 
     # --- the voice-following posture ------------------------------------------------------
     follow = np.array([style.loud_follow_deg, style.f0_follow_deg, style.timbre_follow_deg,
                        style.slope_follow_deg])
     voice = ex * voice_drive(prosody) @ follow
-    # yaw and roll follow more slowly than pitch, whose fast share the nods already carry
-    for axis in (1, 2):
-        voice[:, axis] = _centred_mean(voice[:, axis], 0.6)
+    for axis, seconds in enumerate(VOICE_AXIS_SMOOTH_S):
+        voice[:, axis] = _centred_mean(voice[:, axis], seconds)
     deg += voice
+    # balance everything locked to speech and pauses (posture targets have random signs)
+    deg -= _speaking_pose(deg, prosody)
+    deg += posture.track
 
     # --- unlocked: drift, breathing, micro-motion ------------------------------------------
     act = _activity(prosody, style.pause_activity)
     for k in range(3):
         deg[:, k] += smooth_ou(n, style.drift_deg[k], style.drift_tau_s, rng)
-        deg[:, k] += style.micro_deg * ex * band_noise(n, 1.5, 5.0, rng) * act
+        deg[:, k] += MICRO_AXES[k] * style.micro_deg * ex * band_noise(n, 1.5, 5.0, rng) * act
+        deg[:, k] += TREMOR_DEG[k] * ex * band_noise(n, 5.0, 9.0, rng) * act
     phase = rng.uniform(0, 2 * np.pi) + np.cumsum(
         2 * np.pi * style.breath_hz * (1.0 + 0.1 * band_noise(n, 0.02, 0.1, rng))) / FS
     deg[:, 0] += style.breath_deg * np.sin(phase)
     deg[:, 2] += 0.3 * style.breath_deg * np.sin(phase + 0.5)
     return deg_to_rotvec(deg)
+
+
+def _pause_gesture(deg: np.ndarray, t: int, kind: int, style: SpeakerStyle,
+                   rng: np.random.Generator) -> None:
+    """Add a nod (``kind`` 0) or a glance aside and back (1) centred on frame ``t``.
+
+    Nods go down like a listener's; glances (looking away while thinking) turn either way
+    and drag a little roll, as yaw posture shifts do.
+    """
+    ex = style.expressivity
+    wp, wy, _ = style.axis_weights
+    if kind == 0:
+        dur = rng.uniform(0.35, 0.7)
+        i0, bb = bump(len(deg), t, 0.45 * dur, 0.55 * dur)
+        _add(deg[:, 0], i0, bb, rng.uniform(1.2, 3.0) * ex * wp)
+        return
+    dur = rng.uniform(0.4, 0.9)
+    amp = rng.choice([-1.0, 1.0]) * rng.uniform(1.0, 2.5) * ex * wy
+    i0, bb = bump(len(deg), t, 0.4 * dur, 0.6 * dur)
+    _add(deg[:, 1], i0, bb, amp)
+    _add(deg[:, 2], i0, bb, amp * style.yaw_roll * 0.5)
 
 
 def _pauses(prosody: Prosody, min_s: float) -> list[tuple[int, int]]:

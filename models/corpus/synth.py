@@ -1,9 +1,10 @@
-"""Speech for the synthesised corpus: sentences from a small grammar, spoken by espeak-ng.
+"""Speech for the synthesised corpus: sentences from a small grammar, spoken by espeak-ng,
+flite or festival.
 
-An utterance is a sequence of phrases (one espeak-ng call each, so their timing is known)
+An utterance is a sequence of phrases (one synthesiser call each, so their timing is known)
 separated by pauses of at least 200 ms, with longer "listening" silences now and then, on a
 faint noise floor. Everything is drawn from a numpy Generator, so an utterance is a pure
-function of its seed; espeak-ng itself is deterministic for a given text and voice.
+function of its seed; the engines are deterministic for a given text, voice and settings.
 """
 
 from __future__ import annotations
@@ -22,11 +23,20 @@ import numpy as np
 from headsync.controller.audio.ingest import read_audio
 from headsync.core.errors import InputError, RuntimeFailure
 from headsync.core.rates import FRAME_RATE_HZ, HOP_SAMPLES, SAMPLE_RATE_HZ
-from headsync.models.corpus.speakers import SpeakerStyle
+from headsync.models.corpus.speakers import ESPEAK_NG, FESTIVAL, FLITE, SpeakerStyle
 
 log = logging.getLogger(__name__)
 
 ESPEAK = "espeak-ng"
+# the Debian packages each engine needs (festival's voices are packages of their own)
+DEBIAN_PACKAGES = {ESPEAK_NG: ("espeak-ng",), FLITE: ("flite",),
+                   FESTIVAL: ("festival", "festvox-kallpc16k", "festvox-kdlpc16k",
+                              "festvox-us-slt-hts")}
+ENGINE_RATE_WPM = 170.0  # about the speaking rate of the flite and festival voices
+# Mean F0 (Hz) of the voices whose F0 target can be set; the others (flite's rms, the HTS
+# voice) keep their own F0, and their speaker's warp moves it.
+VOICE_F0_HZ = {"kal16": 95.0, "awb": 120.0, "slt": 164.0, "kal_diphone": 105.0,
+               "ked_diphone": 105.0}
 MIN_PAUSE_S = 0.2  # shortest pause between phrases: a phrase boundary
 
 # --- a tiny grammar ----------------------------------------------------------------------
@@ -137,11 +147,37 @@ def make_phrase(rng: np.random.Generator, words_mean: float) -> str:
     return text[0].upper() + text[1:] + end
 
 
-# --- espeak-ng -----------------------------------------------------------------------------
+# --- the engines ---------------------------------------------------------------------------
 
-def espeak_available() -> bool:
-    """Whether the espeak-ng program is on PATH."""
-    return shutil.which(ESPEAK) is not None
+def missing_engines(engines: set[str]) -> list[str]:
+    """The Debian packages to install for those of ``engines`` whose program is missing."""
+    return [pkg for engine in sorted(engines) if shutil.which(engine) is None
+            for pkg in DEBIAN_PACKAGES[engine]]
+
+
+def _run_engine(cmd: list[str], engine: str, voice: str, stdin: bytes | None = None
+                ) -> np.ndarray:
+    """Run a synthesiser that writes a WAV to stdout; return float32 samples at 16 kHz.
+
+    Raises:
+        RuntimeFailure: the program is missing, fails or writes no readable WAV.
+    """
+    if shutil.which(cmd[0]) is None:
+        raise RuntimeFailure(f"{engine} is not installed (Debian: apt-get install "
+                             f"{' '.join(DEBIAN_PACKAGES[engine])})")
+    proc = subprocess.run(cmd, input=stdin, capture_output=True, check=False)
+    if proc.returncode != 0 or not proc.stdout:
+        raise RuntimeFailure(f"{engine} failed ({proc.returncode}) for voice {voice}: "
+                             f"{proc.stderr.decode(errors='replace').strip()[-300:]} "
+                             f"(Debian: apt-get install {' '.join(DEBIAN_PACKAGES[engine])})")
+    # A WAV on a pipe may have no true sizes (espeak-ng cannot seek back); the ingest reads
+    # it to its end and converts any rate (22.05, 32 kHz) to 16 kHz as it converts any file.
+    try:
+        samples, _ = read_audio(io.BytesIO(proc.stdout), name=f"{engine} ({voice})",
+                                log_level=logging.DEBUG)
+    except InputError as exc:
+        raise RuntimeFailure(f"{engine} did not return a readable WAV stream: {exc}") from None
+    return samples
 
 
 def espeak(text: str, voice: str, rate_wpm: int, pitch: int, pitch_range_pct: int,
@@ -151,27 +187,91 @@ def espeak(text: str, voice: str, rate_wpm: int, pitch: int, pitch_range_pct: in
     Raises:
         RuntimeFailure: espeak-ng is missing or fails.
     """
-    if not espeak_available():
-        raise RuntimeFailure("espeak-ng is not installed (Debian: apt-get install espeak-ng)")
     ssml = f'<speak><prosody range="{pitch_range_pct}%">{escape(text)}</prosody></speak>'
     cmd = [ESPEAK, "-v", voice, "-s", str(rate_wpm), "-p", str(pitch), "-g", str(word_gap),
            "-m", "-z", "--stdout", ssml]
-    proc = subprocess.run(cmd, capture_output=True, check=False)
-    if proc.returncode != 0:
-        raise RuntimeFailure(f"espeak-ng failed ({proc.returncode}) for voice {voice}: "
-                             f"{proc.stderr.decode(errors='replace').strip()}")
-    # The WAV on the pipe has no true sizes (espeak-ng cannot seek back); the ingest reads
-    # it to its end and converts 22.05 kHz to 16 kHz as it converts any file.
-    try:
-        samples, _ = read_audio(io.BytesIO(proc.stdout), name=f"espeak-ng ({voice})",
-                                log_level=logging.DEBUG)
-    except InputError as exc:
-        raise RuntimeFailure(f"espeak-ng did not return a readable WAV stream: {exc}") from None
-    return samples
+    return _run_engine(cmd, ESPEAK_NG, voice)
+
+
+def _f0_target(voice: str, pitch: int) -> float | None:
+    """Mean F0 for espeak-style ``pitch`` 0..99 (50: the voice's own; +-20: +-4 semitones)."""
+    base = VOICE_F0_HZ.get(voice)
+    return None if base is None else base * 2.0 ** ((pitch - 50) / 60.0)
+
+
+def flite(text: str, voice: str, rate_wpm: int, pitch: int) -> np.ndarray:
+    """Speak ``text`` with flite (durations stretched to ``rate_wpm``); 16 kHz float32.
+
+    Raises:
+        RuntimeFailure: flite is missing or fails.
+    """
+    cmd = [FLITE, "-voice", voice, "--setf", f"duration_stretch={ENGINE_RATE_WPM / rate_wpm:.3f}"]
+    f0 = _f0_target(voice, pitch)
+    if f0 is not None:
+        cmd += ["--setf", f"int_f0_target_mean={f0:.1f}"]
+    return _run_engine([*cmd, "-t", text, "-o", "/dev/stdout"], FLITE, voice)
+
+
+def festival(text: str, voice: str, rate_wpm: int, pitch: int, pitch_range_pct: int
+             ) -> np.ndarray:
+    """Speak ``text`` with a festival voice (rate, and F0 where the voice takes targets).
+
+    Raises:
+        RuntimeFailure: festival or the voice is missing, or synthesis fails.
+    """
+    quoted = text.replace("\\", " ").replace('"', " ")
+    lines = [f"(voice_{voice})",
+             f"(Parameter.set 'Duration_Stretch {ENGINE_RATE_WPM / rate_wpm:.3f})"]
+    f0 = _f0_target(voice, pitch)
+    if f0 is not None:  # the diphone voices' linear-regression F0 model takes a target
+        lines.append(f"(set! int_lr_params '((target_f0_mean {f0:.1f}) (target_f0_std "
+                     f"{0.14 * f0 * pitch_range_pct / 100:.1f}) (model_f0_mean 170) "
+                     "(model_f0_std 34)))")
+    if voice.endswith("_hts"):  # HTS voices predict their own durations: set the speed
+        lines.append("(set! hts_engine_params (append hts_engine_params "
+                     f'(list (list "-r" {rate_wpm / ENGINE_RATE_WPM:.3f}))))')
+    lines.append(f'(utt.save.wave (utt.synth (Utterance Text "{quoted}")) "-" \'riff)')
+    script = "\n".join(lines) + "\n"
+    return _run_engine([FESTIVAL, "--pipe"], FESTIVAL, voice, stdin=script.encode())
+
+
+def warp(audio: np.ndarray, factor: float) -> np.ndarray:
+    """Scale all frequencies by ``factor`` (pitch and formants; duration by 1/factor).
+
+    Played at the same rate, a resampled voice sounds like a speaker with a shorter
+    (``factor`` > 1) or longer vocal tract: one more voice from each recorded one.
+    """
+    if abs(factor - 1.0) < 1e-3:
+        return audio
+    from scipy.signal import resample_poly
+
+    down = 200
+    up = round(down / factor)
+    return resample_poly(audio, up, down).astype(np.float32)
+
+
+def speak(text: str, style: SpeakerStyle, rate_wpm: int, pitch: int, pitch_range_pct: int
+          ) -> np.ndarray:
+    """Speak ``text`` with the speaker's engine and voice; 16 kHz float32 samples.
+
+    Raises:
+        RuntimeFailure: the engine is missing or fails.
+        InputError: the speaker names an engine that does not exist.
+    """
+    if style.engine == ESPEAK_NG:
+        audio = espeak(text, style.voice, rate_wpm, pitch, pitch_range_pct, style.word_gap)
+    elif style.engine == FLITE:
+        audio = flite(text, style.voice, rate_wpm, pitch)
+    elif style.engine == FESTIVAL:
+        audio = festival(text, style.voice, rate_wpm, pitch, pitch_range_pct)
+    else:
+        raise InputError(f"speaker {style.name}: unknown speech engine {style.engine!r} "
+                         f"(known: {', '.join(DEBIAN_PACKAGES)})")
+    return warp(audio, style.warp)
 
 
 def _trim(audio: np.ndarray, rel_db: float = -45.0, margin_s: float = 0.02) -> np.ndarray:
-    """Cut espeak's leading and trailing silence (so our pauses are what we insert)."""
+    """Cut the engine's leading and trailing silence (so our pauses are what we insert)."""
     hop = HOP_SAMPLES
     n = len(audio) // hop
     if n == 0:
@@ -276,7 +376,7 @@ def synth_utterance(style: SpeakerStyle, target_s: float, rng: np.random.Generat
         rate = int(np.clip(style.rate_wpm * rng.uniform(0.92, 1.08), 80, 400))
         pitch = int(np.clip(style.pitch + rng.integers(-6, 7), 0, 99))
         prange = int(np.clip(style.pitch_range_pct * rng.uniform(0.85, 1.15), 20, 200))
-        audio = _trim(espeak(text, style.voice, rate, pitch, prange, style.word_gap))
+        audio = _trim(speak(text, style, rate, pitch, prange))
         if audio.size == 0:
             continue
         start = n / SAMPLE_RATE_HZ

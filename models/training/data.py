@@ -37,6 +37,8 @@ class Utterance:
     vad: np.ndarray  # (n,) bool; from .vad.csv or from the audio energy
     vad_source: str  # "file" or "energy"
     pose_offset: np.ndarray = field(default_factory=lambda: np.zeros(3))  # removed mean pose
+    # (n,) the regressor's 4th target: log1p of the head's 250 ms mean speed (deg/s)
+    activity: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
 
     @property
     def n(self) -> int:
@@ -82,6 +84,7 @@ def featurise(rec: Recording, cfg: FeatureConfig) -> Utterance:
     """
     from headsync.controller.audio.conditioning import condition
     from headsync.controller.features import log_energy, mfcc
+    from headsync.models.training.gestures import activity_target
 
     audio, _ = condition(rec.audio, name=rec.path)
     feats = mfcc(audio, cfg)
@@ -95,7 +98,7 @@ def featurise(rec: Recording, cfg: FeatureConfig) -> Utterance:
     offset = motion.mean(axis=0)
     return Utterance(speaker=rec.speaker, name=rec.name, mfcc=feats[:n].astype(np.float32),
                      loudness_db=energy[:n].astype(np.float32), motion=motion - offset,
-                     pose_offset=offset,
+                     pose_offset=offset, activity=activity_target(motion).astype(np.float32),
                      vad=np.asarray(vad, dtype=bool),
                      vad_source="file" if rec.vad is not None else "energy")
 
@@ -157,6 +160,9 @@ def fit_norm(arrays: list[np.ndarray], min_std: float = 1e-6) -> Norm:
 class FrameTable:
     """Regressor examples: (MFCC context of frame t, motion at t) over a list of utterances.
 
+    With ``activity_norm`` the targets have a 4th column, the normalised motion activity
+    (``Utterance.activity``).
+
     The MFCC of every utterance is normalised and edge-padded by ``past`` / ``future`` frames
     (the first/last frame repeated, as at the runtime's stream start and end) and all are
     concatenated; frame t of utterance u has its context at rows ``base[u] + t ...
@@ -164,7 +170,7 @@ class FrameTable:
     """
 
     def __init__(self, utts: list[Utterance], past: int, future: int, mfcc_norm: Norm,
-                 motion_norm: Norm) -> None:
+                 motion_norm: Norm, activity_norm: Norm | None = None) -> None:
         if not utts:
             raise ValueError("no utterances")
         self.past, self.future = past, future
@@ -176,7 +182,10 @@ class FrameTable:
             f = mfcc_norm.apply(u.mfcc)
             p = np.concatenate([np.repeat(f[:1], past, 0), f, np.repeat(f[-1:], future, 0)])
             padded.append(p)
-            targets.append(motion_norm.apply(u.motion))
+            target = motion_norm.apply(u.motion)
+            if activity_norm is not None:  # the 4th column: the motion activity
+                target = np.concatenate([target, activity_norm.apply(u.activity[:, None])], 1)
+            targets.append(target)
             starts.append(offset + np.arange(u.n))
             self.lengths.append(u.n)
             offset += len(p)

@@ -90,18 +90,32 @@ def write_card(onnx_path: str | Path, card: dict) -> Path:
 
 def regressor_card(*, architecture: str, past: int, future: int, n_mfcc: int, features: dict,
                    input_norm: dict, output_norm: dict, training_data: str, metrics: dict,
-                   seed: int, selection: str) -> dict:
-    """The card fields of a regressor (models/README.md, "Model cards")."""
+                   seed: int, selection: str, activity_norm: dict | None = None,
+                   gestures: dict | None = None) -> dict:
+    """The card fields of a regressor (models/README.md, "Model cards").
+
+    ``activity_norm`` (the 4th output's normalisation) and ``gestures`` (the gesture
+    sampler's fitted gains, controller/gestures.py) go together: a regressor with the
+    activity output."""
     ctx = past + 1 + future
+    extra: dict = {}
+    layout = ("[N, 3]: rotation vector (rx pitch, ry yaw, rz roll) of frame t, normalised; "
+              "motion = y * output_norm.std + output_norm.mean (rad)")
+    if activity_norm is not None:
+        layout = ("[N, 4]: columns 0-2 the rotation vector (rx pitch, ry yaw, rz roll) of "
+                  "frame t, normalised, motion = y * output_norm.std + output_norm.mean "
+                  "(rad); column 3 the motion activity, speed = expm1(y * activity_norm.std "
+                  "+ activity_norm.mean) (deg/s, the 250 ms mean speed of the 5 Hz low-passed "
+                  "motion)")
+        extra = {"activity_norm": activity_norm, "gestures": gestures}
     return {
         "kind": "regressor",
         "architecture": architecture,
         "input_layout": f"[N, {ctx * n_mfcc}]: {ctx} MFCC frames t-{past}..t+{future} in time "
                         f"order, {n_mfcc} coefficients each, normalised by input_norm "
                         "(per coefficient); edge-padded at stream start and end",
-        "output_layout": "[N, 3]: rotation vector (rx pitch, ry yaw, rz roll) of frame t, "
-                         "normalised; motion = y * output_norm.std + output_norm.mean (rad)",
-        "input_norm": input_norm, "output_norm": output_norm,
+        "output_layout": layout,
+        "input_norm": input_norm, "output_norm": output_norm, **extra,
         "context_past": past, "context_future": future, "n_mfcc": n_mfcc,
         "features": features, "training_data": training_data, "metrics": metrics,
         "selection": selection, "seed": seed,
@@ -110,9 +124,15 @@ def regressor_card(*, architecture: str, past: int, future: int, n_mfcc: int, fe
 
 def postfilter_card(*, architecture: str, window: int, hop: int, keep_start: int,
                     keep_stop: int, norm: dict, training_data: str, metrics: dict, seed: int,
-                    selection: str) -> dict:
-    """The card fields of a post-filter (models/README.md, "Model cards")."""
-    return {
+                    selection: str, structure: dict | None = None) -> dict:
+    """The card fields of a post-filter (models/README.md, "Model cards").
+
+    ``structure`` (optional, e.g. :meth:`AESpec.structure`) is written as
+    ``architecture_detail``: the layer widths and, for the low-pass design, the fixed
+    smoother inside the graph (its sigma), so a reader need not open the ONNX file. The
+    runtime does not read it: the graph maps a window to a window whatever its inside.
+    """
+    card = {
         "kind": "postfilter",
         "architecture": architecture,
         "input_layout": f"[N, {window * 3}]: {window} motion rows in time order, each "
@@ -125,3 +145,6 @@ def postfilter_card(*, architecture: str, window: int, hop: int, keep_start: int
         "training_data": training_data, "metrics": metrics, "selection": selection,
         "seed": seed,
     }
+    if structure is not None:
+        card["architecture_detail"] = structure
+    return card

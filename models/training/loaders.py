@@ -19,9 +19,11 @@ nothing usable is left does loading stop with an :class:`~headsync.core.errors.I
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import logging
 import re
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -36,6 +38,7 @@ log = logging.getLogger(__name__)
 
 MAX_DURATION_MISMATCH_S = 1.0  # motion and audio longer than this apart: not the same take
 MIN_FRAMES = 10  # shorter recordings carry nothing to learn from
+AUGMENTED_TAG = "+aug"  # augmented copies are named <utt>+aug1, <utt>+aug2, ...
 
 
 @dataclass(frozen=True)
@@ -451,3 +454,78 @@ def _splits_from_meta(meta: dict, speakers: list[str], recordings: list[Recordin
                     "using automatic splits")
         return None
     return out
+
+
+# --- augmentation -----------------------------------------------------------------------------
+
+
+def clean_vad(rec: Recording) -> np.ndarray:
+    """The recording's voice activity: its ``.vad.csv``, or :func:`energy_vad` of its audio.
+
+    The energy is taken on the conditioned audio with the default features, as
+    ``data.featurise`` takes it, so a recording without a ``.vad.csv`` gets the same voice
+    activity here as it would there.
+    """
+    if rec.vad is not None:
+        return np.asarray(rec.vad, dtype=bool)
+    from headsync.controller.audio.conditioning import condition
+    from headsync.controller.features import log_energy
+
+    audio, _ = condition(rec.audio, name=rec.path)
+    vad = energy_vad(log_energy(audio)[:len(rec.motion)])
+    return np.concatenate([vad, np.zeros(max(0, len(rec.motion) - len(vad)), dtype=bool)])
+
+
+def augmented_copies(rec: Recording, n: int, seed: int) -> list[Recording]:
+    """``n`` copies of ``rec`` with augmented audio and the clean recording's motion and VAD.
+
+    The audio of copy ``k`` goes through :func:`headsync.models.training.augment.augment`
+    (noise, reverberation, microphone colouring, level, MP3) with a generator seeded by
+    (``seed``, the recording's ``speaker/name``, ``k``), so a copy does not depend on which
+    other recordings are augmented or in what order. The head motion is the clean one (the
+    same speech, the same head), and so is the voice activity: noise in the pauses must not
+    turn them into speech (:func:`clean_vad`). Copies are named ``<name>+aug<k>``.
+
+    Args:
+        rec: a loaded recording (:func:`load_recording`).
+        n: number of copies (0 gives none).
+        seed: augmentation seed (the training seed, say).
+
+    Returns:
+        The copies, in order k = 1..n.
+    """
+    from headsync.models.training.augment import augment
+
+    if n <= 0:
+        return []
+    vad = clean_vad(rec)
+    key = zlib.crc32(f"{rec.speaker}/{rec.name}".encode())
+    copies = []
+    for k in range(1, n + 1):
+        rng = np.random.default_rng(np.random.SeedSequence([seed, key, k]))
+        copies.append(dataclasses.replace(
+            rec, name=f"{rec.name}{AUGMENTED_TAG}{k}", vad=vad,
+            audio=augment(rec.audio, SAMPLE_RATE_HZ, rng)))
+    return copies
+
+
+def augment_corpus(raw: RawCorpus, n: int, seed: int, split: str = "train") -> RawCorpus:
+    """``raw`` with ``n`` augmented copies of every recording of ``split`` added.
+
+    Copies join their original's split: a split that lists speakers takes them as they are;
+    one that lists ``speaker/utterance`` keys gets the copies' keys added. The other splits
+    are unchanged, so validation and test stay clean.
+
+    Raises:
+        InputError: ``split`` is not one of the corpus's splits.
+    """
+    if split not in raw.splits:
+        raise InputError(f"no split {split!r} to augment (splits: {', '.join(raw.splits)})")
+    members = set(raw.splits[split])
+    chosen = [r for r in raw.recordings if r.speaker in members or
+              f"{r.speaker}/{r.name}" in members]
+    copies = [c for r in chosen for c in augmented_copies(r, n, seed)]
+    splits = {k: list(v) for k, v in raw.splits.items()}
+    splits[split] += [f"{c.speaker}/{c.name}" for c in copies if c.speaker not in members]
+    log.info("augmentation: %d copies of %d %s recordings", len(copies), len(chosen), split)
+    return dataclasses.replace(raw, recordings=[*raw.recordings, *copies], splits=splits)

@@ -39,15 +39,36 @@ class RegSpec:
     past: int = 25
     future: int = 25
     label: str = "mlp-512x2"
+    activity: bool = True  # a 4th output: the motion activity (controller/gestures.py)
+
+    @property
+    def outputs(self) -> int:
+        """Output width: the rotation vector, and the activity when the spec has it."""
+        return 3 + int(self.activity)
+
+    def macs_per_frame(self, n_mfcc: int = 13) -> int:
+        """Multiply-accumulates per output frame: what ``headsync predict`` pays per 10 ms."""
+        ctx = self.past + 1 + self.future
+        if self.kind == "mlp":
+            dims = (ctx * n_mfcc, *self.hidden, self.outputs)
+            return sum(a * b for a, b in itertools.pairwise(dims))
+        macs, length, width = 0, ctx, n_mfcc
+        for _ in range(3):  # 3 x Conv1d(channels, k=5, stride 2)
+            length = (length - 5) // 2 + 1
+            macs += length * self.channels * width * 5
+            width = self.channels
+        dims = (length * self.channels, *self.hidden, self.outputs)
+        return macs + sum(a * b for a, b in itertools.pairwise(dims))
 
     def describe(self, n_mfcc: int = 13) -> str:
         """One-line description of the architecture for the report."""
         ctx = self.past + 1 + self.future
         if self.kind == "mlp":
-            widths = "-".join(str(w) for w in (ctx * n_mfcc, *self.hidden, 3))
+            widths = "-".join(str(w) for w in (ctx * n_mfcc, *self.hidden, self.outputs))
             return f"MLP {widths}, ReLU, dropout {self.dropout:g}"
         return (f"1-D conv over {ctx} frames: 3 x Conv1d({self.channels}, k=5, stride 2), ReLU, "
-                f"then MLP {'-'.join(str(w) for w in self.hidden)}-3, dropout {self.dropout:g}")
+                f"then MLP {'-'.join(str(w) for w in self.hidden)}-{self.outputs}, dropout "
+                f"{self.dropout:g}")
 
 
 class FrameRegressor(nn.Module):
@@ -63,7 +84,7 @@ class FrameRegressor(nn.Module):
             layers: list[nn.Module] = []
             for a, b in itertools.pairwise(dims):
                 layers += [nn.Linear(a, b), nn.ReLU(), nn.Dropout(spec.dropout)]
-            layers.append(nn.Linear(dims[-1], 3))
+            layers.append(nn.Linear(dims[-1], spec.outputs))
             self.conv = None
             self.head = nn.Sequential(*layers)
         elif spec.kind == "conv":
@@ -78,13 +99,14 @@ class FrameRegressor(nn.Module):
             layers = [nn.Dropout(spec.dropout)]
             for a, b in itertools.pairwise(dims):
                 layers += [nn.Linear(a, b), nn.ReLU(), nn.Dropout(spec.dropout)]
-            layers.append(nn.Linear(dims[-1], 3))
+            layers.append(nn.Linear(dims[-1], spec.outputs))
             self.head = nn.Sequential(*layers)
         else:
             raise ValueError(f"unknown regressor kind {spec.kind!r}")
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Map stacked MFCC contexts (B, context * n_mfcc) to rotation vectors (B, 3)."""
+        """Map stacked MFCC contexts (B, context * n_mfcc) to rotation vectors (B, 3), and
+        the activity as a 4th column when the spec has it."""
         if self.conv is None:
             return self.head(x)
         frames = x.reshape(x.shape[0], self.context, self.n_mfcc).transpose(1, 2)
@@ -93,9 +115,9 @@ class FrameRegressor(nn.Module):
 
 @torch.no_grad()
 def predict_table(model: nn.Module, table: FrameTable, batch: int = 4096) -> np.ndarray:
-    """Normalised predictions for every frame of a table, (len(table), 3)."""
+    """Normalised predictions for every frame of a table, (len(table), outputs)."""
     model.eval()
-    out = np.empty((len(table), 3), dtype=np.float32)
+    out = np.empty((len(table), table.targets.shape[1]), dtype=np.float32)
     for i in range(0, len(table), batch):
         idx = np.arange(i, min(i + batch, len(table)))
         out[idx] = model(torch.from_numpy(table.inputs(idx))).numpy()

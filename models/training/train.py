@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from headsync.controller.config import FeatureConfig
+from headsync.controller.gestures import GestureParams
 from headsync.core.errors import InputError
 from headsync.models.training import export
 from headsync.models.training.autoencoder import (
@@ -52,16 +53,24 @@ from headsync.models.training.data import (
     WindowTable,
     fit_norm,
 )
+from headsync.models.training.gestures import fit_gesture_params
 from headsync.models.training.regressor import RegSpec, predict_table, train_regressor
 
 log = logging.getLogger(__name__)
 
 WINDOW = 50
 PAPER_LAYOUT = {"window": WINDOW, "hop": 25, "keep_start": 0, "keep_stop": WINDOW}
-# Low-latency layout: rows 44..49 kept (look-ahead 49 - 44 = 5 frames = 50 ms <= 60 ms), hop 2
-# so every frame is the overlap-add of three windows instead of the single window a hop of 4
-# over rows 44..47 would give (no seams every 40 ms).
-LOW_LATENCY_LAYOUT = {"window": WINDOW, "hop": 2, "keep_start": 44, "keep_stop": WINDOW}
+# Low-latency layout: rows 44..45 kept (look-ahead 49 - 44 = 5 frames = 50 ms <= 60 ms), hop 2:
+# each frame comes from a row with 4-5 frames of look-ahead. Keeping rows 44..49 instead
+# (three windows per frame) spends most of the Hann weight on rows 46..48, which see only
+# 1-3 frames ahead: on Gaussian noise that filter was 24 % worse than a Gaussian FIR with the
+# same 5-frame look-ahead. The low-pass design's fixed smoother is the same at every window
+# offset, so one window per frame gives no seams (its 25-50 Hz share stays below the old
+# three-window layout's with the previous designs).
+LOW_LATENCY_LAYOUT = {"window": WINDOW, "hop": 2, "keep_start": 44, "keep_stop": 46}
+# Multiply-accumulates per frame a shipped regressor may cost (about 0.55 ms of onnxruntime
+# per 100 frames on one core): see Plan.reg_candidates.
+REGRESSOR_MACS_BUDGET = 250_000
 LOW_LATENCY_PAST = 40
 LOW_LATENCY_FUTURE = 2
 SHIPPED = ("regressor", "postfilter", "regressor_lowlatency", "postfilter_lowlatency")
@@ -85,12 +94,15 @@ class Plan:
         max_epochs=40, max_seconds=200, patience=4, batch_size=128, lr=1e-4,
         examples_per_epoch=40_000))
     study: bool = True
+    augment_copies: int = 2  # augmented copies of each training recording (load_dataset)
+    # Candidates within REGRESSOR_MACS_BUDGET. The 512-wide MLPs and conv64-256 of earlier
+    # releases won validation by < 0.01 nMSE but cost 0.9-1.5 ms of onnxruntime per 100
+    # frames (conv layers run 2-3x slower per multiply than matrix products there), which
+    # alone is a third of `headsync predict`'s 1 s budget for 5 minutes of speech (300x).
     reg_candidates: tuple[RegSpec, ...] = (
-        RegSpec("mlp", (512, 512), 0.2, label="mlp-512x2"),
-        # 512 wide, not 1024: a 1024x3 MLP (11 MB) wins validation by 0.004 nMSE but puts the
-        # four shipped models over the 25 MB budget
-        RegSpec("mlp", (512, 512, 512), 0.3, label="mlp-512x3"),
-        RegSpec("conv", (256,), 0.2, channels=64, label="conv64-256"),
+        RegSpec("mlp", (256, 256), 0.2, label="mlp-256x2"),
+        RegSpec("mlp", (256, 256), 0.4, label="mlp-256x2-drop0.4"),
+        RegSpec("mlp", (192, 192, 192), 0.3, label="mlp-192x3"),
     )
 
     @classmethod
@@ -98,7 +110,7 @@ class Plan:
         """Tiny budgets and small candidates: the whole pipeline in well under a minute."""
         tiny = Budget(max_epochs=2, max_seconds=10, patience=2, batch_size=128, lr=1e-3,
                       examples_per_epoch=2000)
-        return cls(quick=True, seed=seed, threads=threads, reg_budget=tiny,
+        return cls(quick=True, seed=seed, threads=threads, augment_copies=1, reg_budget=tiny,
                    crossfit_budget=replace(tiny, max_epochs=1),
                    ae_budget=Budget(max_epochs=2, max_seconds=15, patience=2, batch_size=64,
                                     lr=1e-4, examples_per_epoch=1000),
@@ -125,6 +137,8 @@ def ae_candidates(quick: bool) -> list[AESpec]:
     out = [paper,
            AESpec(encoder=(150, 3000, 180), residual=False, noise_mix=mix,
                   still_weight=STILL_WEIGHT, label="mixed"),
+           AESpec(encoder=(150, 256, 64), lowpass=True, noise_mix=mix,
+                  still_weight=STILL_WEIGHT, label="lowpass-mixed"),
            AESpec(encoder=(150, 3000, 180), residual=True, noise_mix=mix,
                   still_weight=STILL_WEIGHT, label="residual-mixed")]
     return out[::2] if quick else out
@@ -172,13 +186,19 @@ class _Timer:
         self.summary.stages.append(Stage(self.name, round(dt, 1), self.detail))
 
 
-def _selection_score(scores: dict[str, float]) -> float:
-    """What the shipped post-filter is chosen on: its error on the regressor's own output on
-    the validation speakers, which is what it filters at run time (the paper's synthetic
-    noises are the report's denoising tables); the mean over kinds when there is none."""
-    if "regressor" in scores:
-        return scores["regressor"]
-    return float(np.mean(list(scores.values())))
+def _selection_score(scores: dict[str, float], best: dict[str, float]) -> float:
+    """What the shipped post-filter is chosen on: the mean over the validation noise kinds
+    (dropout, Gaussian, the regressor's own output) of its error relative to the best
+    candidate's on that kind. Choosing on the regressor's output alone rewarded designs
+    that shrink yaw and roll (1 % lower error there) while they were 7x worse than a
+    Gaussian filter on Gaussian noise and 30x worse than the low-pass design on dropout."""
+    return float(np.mean([v / max(best[k], 1e-12) for k, v in scores.items()]))
+
+
+def _best_per_kind(scores: dict[str, dict[str, float]]) -> dict[str, float]:
+    """The lowest validation error of any candidate, per noise kind."""
+    kinds = next(iter(scores.values())).keys()
+    return {k: min(s[k] for s in scores.values()) for k in kinds}
 
 
 def _motions(utts) -> list[np.ndarray]:
@@ -186,7 +206,8 @@ def _motions(utts) -> list[np.ndarray]:
 
 
 def crossfit_predictions(spec: RegSpec, ds: Dataset, mfcc_norm: Norm, motion_norm: Norm,
-                         budget: Budget, seed: int, progress: bool) -> list[np.ndarray]:
+                         budget: Budget, seed: int, progress: bool,
+                         activity_norm: Norm | None = None) -> list[np.ndarray]:
     """Regressor predictions (raw motion units) of every training utterance, each made by a
     model that did not see that utterance's speaker (two folds of training speakers)."""
     train = ds.split("train")
@@ -203,21 +224,25 @@ def crossfit_predictions(spec: RegSpec, ds: Dataset, mfcc_norm: Norm, motion_nor
         out = [u for u in train if getattr(u, key) in held]
         if not fit or not out:
             continue
-        t_fit = FrameTable(fit, spec.past, spec.future, mfcc_norm, motion_norm)
-        t_out = FrameTable(out, spec.past, spec.future, mfcc_norm, motion_norm)
+        t_fit = FrameTable(fit, spec.past, spec.future, mfcc_norm, motion_norm, activity_norm)
+        t_out = FrameTable(out, spec.past, spec.future, mfcc_norm, motion_norm, activity_norm)
         res = train_regressor(spec, t_fit, t_out, budget, seed=seed + 100 + i,
                               progress=progress)
         for u, p in zip(out, t_out.split_by_utterance(predict_table(res.model, t_out)),
                         strict=True):
-            preds[u.key] = motion_norm.invert(p)
+            preds[u.key] = motion_norm.invert(p[:, :3])
     return [preds[u.key] for u in train]
 
 
-def _predict_utts(model, spec: RegSpec, utts, mfcc_norm: Norm, motion_norm: Norm
-                  ) -> list[np.ndarray]:
-    table = FrameTable(utts, spec.past, spec.future, mfcc_norm, motion_norm)
-    return [motion_norm.invert(p) for p in
-            table.split_by_utterance(predict_table(model, table))]
+def _predict_utts(model, spec: RegSpec, utts, mfcc_norm: Norm, motion_norm: Norm,
+                  activity_norm: Norm) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The regressor's motion (rad) and activity (deg/s) for every utterance."""
+    table = FrameTable(utts, spec.past, spec.future, mfcc_norm, motion_norm, activity_norm)
+    parts = table.split_by_utterance(predict_table(model, table))
+    motion = [motion_norm.invert(p[:, :3]) for p in parts]
+    activity = [np.maximum(np.expm1(activity_norm.invert(p[:, 3:4])[:, 0]), 0.0)
+                for p in parts]
+    return motion, activity
 
 
 def _feature_dict(cfg: FeatureConfig) -> dict:
@@ -243,6 +268,7 @@ class _Inputs:
     val: list[Utterance]
     mfcc_norm: Norm
     motion_norm: Norm
+    activity_norm: Norm
     drop_value: np.ndarray
     training_data: str
     features: dict
@@ -253,7 +279,8 @@ class _Inputs:
 
     def frames(self, utts: list[Utterance], spec: RegSpec) -> FrameTable:
         """The regressor's frame table of ``utts`` with the context of ``spec``."""
-        return FrameTable(utts, spec.past, spec.future, self.mfcc_norm, self.motion_norm)
+        return FrameTable(utts, spec.past, spec.future, self.mfcc_norm, self.motion_norm,
+                          self.activity_norm)
 
 
 @dataclass
@@ -278,6 +305,9 @@ class _RegressorErrors:
     xfit_ll: list[np.ndarray]
     val_pred: list[np.ndarray]
     val_pred_ll: list[np.ndarray]
+    gestures: GestureParams  # fitted on the paper regressor's validation output
+    gestures_ll: GestureParams
+    gesture_fit: dict  # what each was fitted to, for the cards
 
 
 @dataclass
@@ -333,10 +363,12 @@ def _fit_inputs(ds: Dataset, plan: Plan, progress: bool) -> _Inputs:
     train, val = ds.split("train"), ds.split("val")
     mfcc_norm = fit_norm([u.mfcc for u in train])
     motion_norm = fit_norm(_motions(train))
+    activity_norm = fit_norm([u.activity[:, None] for u in train])
     # a dropped frame is motion 0 (the head at rest), in the normalised units the AE sees
     drop_value = ((0.0 - motion_norm.mean) / motion_norm.std).astype(np.float32)
     return _Inputs(ds=ds, plan=plan, progress=progress, train=train, val=val,
-                   mfcc_norm=mfcc_norm, motion_norm=motion_norm, drop_value=drop_value,
+                   mfcc_norm=mfcc_norm, motion_norm=motion_norm, activity_norm=activity_norm,
+                   drop_value=drop_value,
                    training_data=_training_data_text(ds), features=_feature_dict(ds.features))
 
 
@@ -361,7 +393,7 @@ def _regressor_selection_record(inp: _Inputs, results: dict[str, TrainResult],
     record: dict = {
         k: {"val_nmse": r.best_val, "epochs": r.best_epoch, "seconds": round(r.seconds, 1),
             "stopped": r.stopped, "architecture": s.describe(n_mfcc),
-            "params": count_parameters(r.model)}
+            "params": count_parameters(r.model), "macs_per_frame": s.macs_per_frame(n_mfcc)}
         for (k, r), s in zip(results.items(), inp.plan.reg_candidates, strict=True)}
     record["chosen"] = chosen
     return record
@@ -413,16 +445,28 @@ def _regressor_errors(inp: _Inputs, regs: _Regressors, summary: TrainSummary
     """
     with _Timer(summary, "cross-fitted regressor errors") as tm:
         xfit = crossfit_predictions(regs.best_spec, inp.ds, inp.mfcc_norm, inp.motion_norm,
-                                    inp.plan.crossfit_budget, inp.seed, inp.progress)
+                                    inp.plan.crossfit_budget, inp.seed, inp.progress,
+                                    inp.activity_norm)
         xfit_ll = crossfit_predictions(regs.ll_spec, inp.ds, inp.mfcc_norm, inp.motion_norm,
-                                       inp.plan.crossfit_budget, inp.seed + 50, inp.progress)
-        val_pred = _predict_utts(regs.best.model, regs.best_spec, inp.val, inp.mfcc_norm,
-                                 inp.motion_norm)
-        val_pred_ll = _predict_utts(regs.ll.model, regs.ll_spec, inp.val, inp.mfcc_norm,
-                                    inp.motion_norm)
+                                       inp.plan.crossfit_budget, inp.seed + 50, inp.progress,
+                                       inp.activity_norm)
+        val_pred, val_act = _predict_utts(regs.best.model, regs.best_spec, inp.val,
+                                          inp.mfcc_norm, inp.motion_norm, inp.activity_norm)
+        val_pred_ll, val_act_ll = _predict_utts(regs.ll.model, regs.ll_spec, inp.val,
+                                                inp.mfcc_norm, inp.motion_norm,
+                                                inp.activity_norm)
         tm.detail = "2 folds of training speakers, paper and low-latency regressors"
+    with _Timer(summary, "gesture sampler gains") as tm:
+        truth = _motions(inp.val)
+        gestures, fit = fit_gesture_params(truth, val_pred, val_act)
+        gestures_ll, fit_ll = fit_gesture_params(truth, val_pred_ll, val_act_ll)
+        tm.detail = (f"drift {np.round(gestures.drift_deg, 2).tolist()} deg, gestures "
+                     f"{np.round(gestures.gesture_deg, 2).tolist()} deg")
+    summary.selection["gestures"] = {"regressor": {**gestures.to_card(), **fit},
+                                     "regressor_lowlatency": {**gestures_ll.to_card(), **fit_ll}}
     return _RegressorErrors(xfit=xfit, xfit_ll=xfit_ll, val_pred=val_pred,
-                            val_pred_ll=val_pred_ll)
+                            val_pred_ll=val_pred_ll, gestures=gestures, gestures_ll=gestures_ll,
+                            gesture_fit={"regressor": fit, "regressor_lowlatency": fit_ll})
 
 
 def _window_tables(inp: _Inputs, train_preds: list[np.ndarray], val_preds: list[np.ndarray],
@@ -465,7 +509,7 @@ def _postfilter_selection_record(pfs: _PostfilterChoice) -> dict:
         k: {"val_nmse": {kk: round(vv, 5) for kk, vv in pfs.scores[k].items()},
             "val_mean": float(np.mean(list(pfs.scores[k].values()))),
             "epochs": r.best_epoch, "seconds": round(r.seconds, 1), "stopped": r.stopped,
-            "architecture": pfs.specs[k].describe(), "params": count_parameters(r.model)}
+            "architecture": r.model.spec.describe(), "params": count_parameters(r.model)}
         for k, r in pfs.results.items()}
     record["chosen"] = pfs.chosen
     return record
@@ -479,8 +523,9 @@ def _select_postfilter(inp: _Inputs, errors: _RegressorErrors, summary: TrainSum
                                                       seed=inp.seed + 7)
     with _Timer(summary, "post-filter selection") as tm:
         results, scores = _train_postfilter_candidates(inp, train_table, val_sets)
-        chosen = min(scores, key=lambda k: _selection_score(scores[k]))
-        tm.detail = ", ".join(f"{k} {_selection_score(v):.3f}"
+        best = _best_per_kind(scores)
+        chosen = min(scores, key=lambda k: _selection_score(scores[k], best))
+        tm.detail = ", ".join(f"{k} {_selection_score(v, best):.3f}"
                               for k, v in scores.items()) + f" -> {chosen}"
     pfs = _PostfilterChoice(results=results, scores=scores,
                             specs={s.label: s for s in ae_candidates(inp.plan.quick)},
@@ -504,7 +549,8 @@ def _train_low_latency_postfilter(inp: _Inputs, errors: _RegressorErrors,
         result = train_autoencoder(spec, train_table, val_sets, inp.drop_value,
                                    inp.plan.ae_budget, seed=inp.seed + 30,
                                    progress=inp.progress)
-        tm.detail = f"{spec.label} val {result.best_val:.3f} (rows 44..49 weighted)"
+        tm.detail = (f"{spec.label} val {result.best_val:.3f} (rows {layout['keep_start']}.."
+                     f"{layout['keep_stop'] - 1} weighted)")
     return _LowLatencyPostfilter(spec=spec, result=result, val_table=val_table)
 
 
@@ -516,15 +562,16 @@ def _train_postfilters(inp: _Inputs, errors: _RegressorErrors, summary: TrainSum
                         low_latency=_train_low_latency_postfilter(inp, errors, choice, summary))
 
 
-def _export_regressors(inp: _Inputs, regs: _Regressors, out: Path,
+def _export_regressors(inp: _Inputs, regs: _Regressors, errors: _RegressorErrors, out: Path,
                        summary: TrainSummary) -> None:
     """Export both regressors to ONNX with their cards, each checked against torch on real
     validation inputs; recorded in ``summary.models``."""
     n_mfcc = inp.train[0].mfcc.shape[1]
     sel_text = (f"chosen on validation speakers ({', '.join(inp.ds.splits['val'])}) among "
                 f"{', '.join(regs.results)}")
-    for name, spec, res in (("regressor", regs.best_spec, regs.best),
-                            ("regressor_lowlatency", regs.ll_spec, regs.ll)):
+    for name, spec, res, gestures in (
+            ("regressor", regs.best_spec, regs.best, errors.gestures),
+            ("regressor_lowlatency", regs.ll_spec, regs.ll, errors.gestures_ll)):
         table = inp.frames(inp.val, spec)
         model = res.model
         path = export.export_onnx(model, out / f"{name}.onnx", table.input_dim)
@@ -535,8 +582,10 @@ def _export_regressors(inp: _Inputs, regs: _Regressors, out: Path,
             n_mfcc=n_mfcc, features=inp.features, input_norm=inp.mfcc_norm.to_json(),
             output_norm=inp.motion_norm.to_json(), training_data=inp.training_data,
             metrics={"val_nmse": round(res.best_val, 5), "best_epoch": res.best_epoch,
-                     "onnx_vs_torch_max_abs": diffs, "params": count_parameters(model)},
-            seed=inp.seed, selection=sel_text))
+                     "onnx_vs_torch_max_abs": diffs, "params": count_parameters(model),
+                     "macs_per_frame": spec.macs_per_frame(n_mfcc)},
+            seed=inp.seed, selection=sel_text, activity_norm=inp.activity_norm.to_json(),
+            gestures={**gestures.to_card(), "fit": errors.gesture_fit[name]}))
         summary.models[name] = {"path": str(path), "val_nmse": res.best_val,
                                 "architecture": spec.describe(n_mfcc),
                                 "onnx_vs_torch": diffs, "bytes": path.stat().st_size}
@@ -547,9 +596,8 @@ def _export_postfilters(inp: _Inputs, pfs: _Postfilters, out: Path, cand_dir: Pa
     """Export both post-filters (and the paper's design when another won, for the report's
     comparison row) to ONNX with their cards, each checked against torch."""
     choice, ll = pfs.choice, pfs.low_latency
-    on = "the regressor's output" if "regressor" in choice.scores[choice.chosen] else \
-        "the mean over noise kinds"
-    ae_sel = f"design chosen on validation MSE on {on} among {', '.join(choice.results)}"
+    ae_sel = ("design chosen on validation MSE relative to the best candidate, averaged over "
+              f"the noise kinds, among {', '.join(choice.results)}")
     exports = [("postfilter", choice.results[choice.chosen], choice.chosen_spec, PAPER_LAYOUT,
                 out, choice.val_table),
                ("postfilter_lowlatency", ll.result, ll.spec, LOW_LATENCY_LAYOUT, out,
@@ -557,29 +605,30 @@ def _export_postfilters(inp: _Inputs, pfs: _Postfilters, out: Path, cand_dir: Pa
     if "paper" in choice.results and choice.chosen != "paper":  # else postfilter.onnx is it
         exports.append(("postfilter_paperdesign", choice.results["paper"],
                         choice.specs["paper"], PAPER_LAYOUT, cand_dir, choice.val_table))
-    for name, res, spec, layout, folder, table in exports:
+    for name, res, _spec, layout, folder, table in exports:
         path = export.export_onnx(res.model, folder / f"{name}.onnx", WINDOW * 3)
         real = table.clean_windows(table.grid(10)[:512]).reshape(-1, WINDOW * 3)
         diffs = export.verify_export(res.model, path, real, seed=inp.seed)
+        trained = res.model.spec  # the spec with its tuned low-pass sigma
         export.write_card(path, export.postfilter_card(
-            architecture=spec.describe(), window=layout["window"], hop=layout["hop"],
+            architecture=trained.describe(), window=layout["window"], hop=layout["hop"],
             keep_start=layout["keep_start"], keep_stop=layout["keep_stop"],
             norm=inp.motion_norm.to_json(), training_data=inp.training_data,
-            metrics={"val_nmse": {k: round(v, 5) for k, v in res.history[
-                res.best_epoch - 1].items() if k.startswith("val_")},
+            metrics={"val_nmse": {k: round(v, 5) for k, v in res.best_record().items()
+                                  if k.startswith("val_")},
                 "best_epoch": res.best_epoch, "onnx_vs_torch_max_abs": diffs,
                 "params": count_parameters(res.model)},
-            seed=inp.seed, selection=ae_sel))
+            seed=inp.seed, selection=ae_sel, structure=trained.structure()))
         summary.models[name] = {"path": str(path), "val_nmse": res.best_val,
-                                "architecture": spec.describe(), "onnx_vs_torch": diffs,
+                                "architecture": trained.describe(), "onnx_vs_torch": diffs,
                                 "bytes": path.stat().st_size}
 
 
-def _export_models(inp: _Inputs, regs: _Regressors, pfs: _Postfilters, out: Path,
-                   cand_dir: Path, summary: TrainSummary) -> None:
+def _export_models(inp: _Inputs, regs: _Regressors, errors: _RegressorErrors,
+                   pfs: _Postfilters, out: Path, cand_dir: Path, summary: TrainSummary) -> None:
     """Export stage: every model to ONNX + card, checked against torch."""
     with _Timer(summary, "export + checks") as tm:
-        _export_regressors(inp, regs, out, summary)
+        _export_regressors(inp, regs, errors, out, summary)
         _export_postfilters(inp, pfs, out, cand_dir, summary)
         total = sum(summary.models[n]["bytes"] for n in SHIPPED)
         tm.detail = f"4 shipped models, {total / 1e6:.1f} MB"
@@ -616,22 +665,30 @@ def run_training(ds: Dataset, out: Path, plan: Plan, progress: bool = True,
     regs = _train_regressors(inp, summary)
     errors = _regressor_errors(inp, regs, summary)
     pfs = _train_postfilters(inp, errors, summary)
-    _export_models(inp, regs, pfs, out, cand_dir, summary)
+    _export_models(inp, regs, errors, pfs, out, cand_dir, summary)
     _write_summary(summary, data_dir, t_start)
     return summary
 
 
 def load_dataset(corpus: str | Path, features: FeatureConfig | None = None,
-                 progress: bool = True) -> Dataset:
+                 progress: bool = True, augment_copies: int = 0, seed: int = 0) -> Dataset:
     """Load, check and featurise a corpus folder.
+
+    Args:
+        augment_copies: augmented copies of every training recording to add (noise,
+            reverberation, microphone colouring, level, MP3 coding: ``training/augment.py``;
+            same motion, so the models learn to move alike whatever the microphone);
+            validation and test stay clean.
 
     Raises:
         InputError: nothing usable in the folder, or a split without utterances.
     """
     from headsync.models.training.data import build_dataset
-    from headsync.models.training.loaders import load_corpus
+    from headsync.models.training.loaders import augment_corpus, load_corpus
 
     raw = load_corpus(corpus, progress=progress)
+    if augment_copies:
+        raw = augment_corpus(raw, augment_copies, seed=seed)
     return build_dataset(raw, features or FeatureConfig(), progress=progress)
 
 

@@ -121,6 +121,24 @@ def test_regressor_card_normalisation_is_the_mfcc_statistics_of_the_train_speake
         assert s in c["training_data"].split("test")[-1]
 
 
+def test_every_full_training_candidate_fits_the_predict_speed_budget():
+    from headsync.models.training.train import REGRESSOR_MACS_BUDGET, Plan
+
+    for spec in Plan().reg_candidates:
+        assert spec.macs_per_frame() <= REGRESSOR_MACS_BUDGET, spec.label
+
+
+@pytest.mark.parametrize("name", ["regressor", "regressor_lowlatency"])
+def test_regressor_cards_carry_the_activity_output_and_the_fitted_gesture_sampler(quick, name):
+    from headsync.controller.gestures import GestureParams
+
+    c = card(quick["out"], name)
+    assert OnnxModel(quick["out"] / f"{name}.onnx", "regressor").card.output_size == 4
+    params = GestureParams.from_card(c["gestures"], name)
+    assert max(params.drift_deg + params.gesture_deg) > 0.1  # the residual was not nothing
+    assert c["gestures"]["fit"]["residual_std_deg"]
+
+
 @pytest.mark.parametrize("name", SHIPPED)
 def test_export_checks_recorded_in_the_cards_are_within_1e5(quick, name):
     diffs = card(quick["out"], name)["metrics"]["onnx_vs_torch_max_abs"]
@@ -204,7 +222,7 @@ def test_regressor_onnx_matches_torch_on_random_and_real_inputs(tmp_path, spec):
     real = real_mfcc_contexts(spec.past, spec.future)
     for x in (rand, real):
         y = ort_run(path, x)
-        assert y.shape == (len(x), 3)
+        assert y.shape == (len(x), spec.outputs)
         assert np.abs(y - torch_run(model, x)).max() <= 1e-5
 
 

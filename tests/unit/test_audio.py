@@ -13,7 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.io import wavfile
-from scipy.signal import resample_poly
+from scipy.signal import firwin, resample_poly
 
 from headsync.controller.audio import (
     AudioSource,
@@ -23,7 +23,7 @@ from headsync.controller.audio import (
     load_wav,
     open_input,
 )
-from headsync.controller.audio.resample import StreamingResampler, ratio
+from headsync.controller.audio.resample import StreamingResampler, kaiser_lowpass, ratio
 from headsync.controller.config import FeatureConfig
 from headsync.controller.features import log_energy, mfcc
 from headsync.controller.stream import split_chunks
@@ -261,6 +261,27 @@ def test_streaming_resampler_equals_resample_poly(rate, n, sizes, seed):
     ref = resample_poly(x, up, down) if n else np.zeros(0)
     assert len(y) == len(ref)
     np.testing.assert_allclose(y, ref, atol=1e-9, rtol=0)
+
+
+@pytest.mark.parametrize("max_rate", [2, 3, 6, 147, 320, 441, 640])
+def test_the_resampling_filter_is_scipys_firwin_bit_for_bit(max_rate):
+    half = 10 * max_rate  # resample_poly's filter for a conversion whose larger factor this is
+    want = firwin(2 * half + 1, 1.0 / max_rate, window=("kaiser", 5.0))
+    np.testing.assert_array_equal(kaiser_lowpass(2 * half + 1, 1.0 / max_rate), want)
+
+
+# 48 and 44.1 kHz compute each phase over a strided view, 11.025 kHz (640 phases) gathers
+# them; 22.05 kHz does either, depending on the block.
+@pytest.mark.parametrize("rate", [48000, 44100, 22050, 11025, 8000])
+def test_streaming_resampler_gives_the_same_floats_for_any_blocks(rate):
+    rng = np.random.default_rng(rate)
+    x = rng.standard_normal(5 * rate)
+    whole = StreamingResampler(rate, SR)
+    want = np.concatenate([whole.push(x), whole.flush()])
+    for sizes in ([rate] * 5, [1, 2, 3, 500, 7] * 2000, rng.integers(1, 2 * rate, 12).tolist()):
+        r = StreamingResampler(rate, SR)
+        got = np.concatenate([r.push(c) for c in split_chunks(x, sizes)] + [r.flush()])
+        np.testing.assert_array_equal(got, want)
 
 
 # --- WavSource pacing ---------------------------------------------------------------------

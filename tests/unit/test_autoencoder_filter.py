@@ -1,4 +1,6 @@
-"""The autoencoder post-filter: windows, kept rows, overlap-add, streaming = offline."""
+"""The autoencoder post-filter: windows, kept rows, overlap-add, streaming = offline; the
+low-pass design (fixed Gaussian low-pass + residual network inside the ONNX graph) starts as
+the linear filter; the shipped graphs still load and follow the window contract."""
 
 from __future__ import annotations
 
@@ -50,8 +52,9 @@ def motion(n: int, seed: int = 0) -> np.ndarray:
     return smooth + rng.normal(0, 0.02, (n, 3))
 
 
-def reference(module, card: dict, x: np.ndarray) -> np.ndarray:
-    """The contract written out window by window, from scratch."""
+def reference(module, card: dict, x: np.ndarray, forward=torch_forward) -> np.ndarray:
+    """The contract written out window by window, from scratch; ``forward(module, z)`` maps
+    normalised (1, W*3) rows to the reconstructed window."""
     w, hop, ks, ke = (card[k] for k in ("window_frames", "hop_frames", "keep_start",
                                         "keep_stop"))
     n = len(x)
@@ -67,7 +70,7 @@ def reference(module, card: dict, x: np.ndarray) -> np.ndarray:
     while k * hop + ks <= n - 1:  # every window whose kept rows touch [0, n)
         rows = [x[min(max(k * hop + j, 0), n - 1)] for j in range(w)]  # edge padding
         z = ((np.array(rows) - in_m) / in_s).reshape(1, -1)
-        y = torch_forward(module, z).reshape(w, 3) * out_s + out_m
+        y = np.asarray(forward(module, z), dtype=float).reshape(w, 3) * out_s + out_m
         for i in range(ks, ke):
             t = k * hop + i
             if 0 <= t < n:
@@ -173,13 +176,212 @@ def test_headsync_filter_method_ae_writes_the_filtered_csv(tmp_path, capsys):
     np.testing.assert_allclose(read_motion_csv(dst), expected, atol=1e-6)
 
 
-@pytest.mark.parametrize("mode", ["paper", "low-latency"])
-def test_shipped_postfilter_streams_like_offline(mode):
+def _shipped(mode: str) -> AutoencoderFilter:
     cfg = load_config()
     _, path = model_paths(cfg, mode)
     if not path.is_file():
         pytest.skip(f"shipped model not trained yet: {path}")
-    filt = AutoencoderFilter.from_config(cfg, mode)
+    return AutoencoderFilter.from_config(cfg, mode)
+
+
+@pytest.mark.parametrize("mode", ["paper", "low-latency"])
+def test_shipped_postfilter_streams_like_offline(mode):
+    filt = _shipped(mode)
     x = motion(523)
     np.testing.assert_allclose(run_stream(filt, split_chunks(x, [1, 10, 37, 4] * 20)),
                                filt.offline(x), atol=1e-6)
+
+
+@pytest.mark.parametrize("mode", ["paper", "low-latency"])
+def test_shipped_postfilter_graphs_still_follow_the_window_contract(mode):
+    """The shipped graphs (trained before the low-pass design) load and run unchanged: the
+    runtime's batched windows and overlap-add give what running their graph on each window
+    alone gives, and a live push of one hop at a time gives the same."""
+    filt = _shipped(mode)
+    x = motion(160, seed=3)
+    expected = reference(filt.model, filt.model.card.raw, x,
+                         forward=lambda m, z: m.run(z.astype(np.float32)))
+    np.testing.assert_allclose(filt.offline(x), expected, atol=2e-6)
+    live = run_stream(filt, split_chunks(x, [filt.hop] * 100))
+    np.testing.assert_allclose(live, expected, atol=2e-6)
+
+
+# --- the low-pass design ---------------------------------------------------------------------
+
+PAPER_LAYOUT, LOW_LATENCY_LAYOUT = (50, 25, 0, 50), (50, 2, 44, 50)
+
+
+def write_lowpass_postfilter(folder, name: str, layout: tuple[int, int, int, int],
+                             sigma: float, *, perturb: float = 0.0, seed: int = 0):
+    """A low-pass design (tiny residual network) exported by the training code with its card.
+
+    ``perturb`` moves the residual off its zero start (a trained model); returns the filter,
+    the torch model and the card.
+    """
+    import torch
+
+    from headsync.models.training import export
+    from headsync.models.training.autoencoder import AESpec, DenoisingAE
+
+    w, hop, ks, ke = layout
+    rng = np.random.default_rng(seed)
+    norm = {"mean": rng.normal(0, 0.02, 3).tolist(), "std": rng.uniform(0.03, 0.1, 3).tolist()}
+    drop_value = ((0.0 - np.array(norm["mean"])) / np.array(norm["std"])).astype(np.float32)
+    torch.manual_seed(seed)
+    spec = AESpec(encoder=(w * 3, 24, 8), lowpass=True, lowpass_sigma=sigma, label=name)
+    model = DenoisingAE(spec, drop_value).eval()
+    if perturb:
+        with torch.no_grad():
+            for prm in model.net.parameters():
+                prm.add_(perturb * torch.randn_like(prm))
+    path = export.export_onnx(model, folder / f"{name}.onnx", w * 3)
+    card = export.postfilter_card(architecture=spec.describe(), window=w, hop=hop,
+                                  keep_start=ks, keep_stop=ke, norm=norm,
+                                  training_data="none (test model)", metrics={}, seed=seed,
+                                  selection="test", structure=spec.structure())
+    export.write_card(path, card)
+    return AutoencoderFilter(OnnxModel(path, "postfilter")), model, card
+
+
+def smoothed(card: dict, sigma: float, dropped: np.ndarray | None = None):
+    """A ``forward`` for :func:`reference`: the edge-normalised Gaussian of each window, a
+    normalised convolution over the real frames (those not flagged in ``dropped``, which
+    maps a normalised window to its per-frame drop flags)."""
+    from headsync.controller.filters.fir import edge_normalised_gaussian_matrix
+
+    w = card["window_frames"]
+    g = edge_normalised_gaussian_matrix(w, sigma)
+
+    def forward(_module, z: np.ndarray) -> np.ndarray:
+        frames = z.reshape(w, 3).astype(float)
+        keep = np.ones(w) if dropped is None else (~dropped(frames)).astype(float)
+        return (g @ (frames * keep[:, None])) / (g @ keep)[:, None]
+    return forward
+
+
+@pytest.mark.parametrize("layout", [PAPER_LAYOUT, LOW_LATENCY_LAYOUT], ids=["paper", "ll"])
+def test_lowpass_design_at_initialisation_is_the_edge_normalised_gaussian(tmp_path, layout):
+    """Before training the low-pass design's graph is exactly its fixed linear low-pass
+    (one-sided at the window's end, where the low-latency layout keeps its rows), so
+    training starts from the linear filter."""
+    sigma = 2.5
+    filt, model, card = write_lowpass_postfilter(tmp_path, "lp", layout, sigma)
+    from headsync.controller.filters.fir import edge_normalised_gaussian_matrix
+
+    z = np.random.default_rng(1).normal(size=(16, 150)).astype(np.float32)
+    g = edge_normalised_gaussian_matrix(50, sigma)
+    expected = np.einsum("ij,bjk->bik", g, z.reshape(16, 50, 3).astype(float)).reshape(16, -1)
+    np.testing.assert_allclose(torch_forward(model, z), expected, atol=1e-5)
+    x = motion(237, seed=4)
+    np.testing.assert_allclose(filt.offline(x), reference(None, card, x, smoothed(card, sigma)),
+                               atol=2e-6)
+
+
+def test_lowpass_design_interpolates_dropped_frames_before_any_training(tmp_path):
+    """Frames dropped to the zero pose are left out of the low-pass averages (normalised
+    convolution), so the untrained filter already repairs dropout instead of averaging the
+    zeros in as a plain smoother does."""
+    from headsync.controller.noise import dropout_noise
+
+    sigma = 2.5
+    filt, _, card = write_lowpass_postfilter(tmp_path, "lp", PAPER_LAYOUT, sigma)
+    t = np.arange(400) / 100.0
+    x = 0.1 * np.sin(2 * np.pi * np.array([0.4, 0.7, 0.3]) * t[:, None] + [0, 1, 2])
+    noisy = dropout_noise(x, np.random.default_rng(0))
+    drop_norm = (0.0 - np.array(card["input_norm"]["mean"])) / np.array(card["input_norm"]["std"])
+
+    def dropped(frames: np.ndarray) -> np.ndarray:
+        return np.abs(frames - drop_norm).max(axis=1) <= 1e-5
+
+    out = filt.offline(noisy)
+    np.testing.assert_allclose(out, reference(None, card, noisy, smoothed(card, sigma, dropped)),
+                               atol=2e-6)
+    plain = reference(None, card, noisy, smoothed(card, sigma))
+    err, err_plain = (float(np.mean((y - x) ** 2)) for y in (out, plain))
+    assert err < 0.02 * err_plain
+
+
+@settings(max_examples=25, deadline=None)
+@given(ll=st.booleans(), n=st.integers(1, 160),
+       sizes=st.lists(st.integers(0, 60), min_size=1, max_size=25))
+def test_trained_lowpass_design_streams_like_its_offline_twin(tmp_path_factory, ll, n, sizes):
+    filt = _trained_lowpass(tmp_path_factory, ll)
+    x = motion(n, seed=n + 2)
+    streamed = run_stream(filt, split_chunks(x, sizes))
+    assert streamed.shape == (n, 3)
+    np.testing.assert_allclose(streamed, filt.offline(x), atol=1e-6, rtol=0)
+
+
+_TRAINED: dict[bool, AutoencoderFilter] = {}
+
+
+def _trained_lowpass(tmp_path_factory, ll: bool) -> AutoencoderFilter:
+    """A low-pass design with its residual moved off zero (one per layout, built once)."""
+    if ll not in _TRAINED:
+        layout = LOW_LATENCY_LAYOUT if ll else PAPER_LAYOUT
+        _TRAINED[ll] = write_lowpass_postfilter(tmp_path_factory.mktemp("lp"), "lp", layout,
+                                                2.0, perturb=0.05, seed=int(ll))[0]
+    return _TRAINED[ll]
+
+
+def test_lowpass_card_describes_the_fixed_low_pass(tmp_path):
+    _, _, card = write_lowpass_postfilter(tmp_path, "lp", LOW_LATENCY_LAYOUT, 1.75)
+    detail = json.loads((tmp_path / "lp.json").read_text())["architecture_detail"]
+    assert detail == card["architecture_detail"]
+    assert detail["form"] == "lowpass+residual"
+    assert detail["lowpass"]["sigma_frames"] == 1.75
+    assert detail["lowpass"]["edge_normalised"] and detail["lowpass"]["dropped_frames_masked"]
+    assert "sigma 1.75 frames" in card["architecture"]
+
+
+def _window_data(seed: int):
+    """Train and validation windows of smooth synthetic motion (normalised), the zero pose."""
+    from headsync.models.training.autoencoder import fixed_sets
+    from headsync.models.training.data import WindowTable, fit_norm
+
+    rng = np.random.default_rng(seed)
+    t = np.arange(1500) / 100.0
+
+    def utt() -> np.ndarray:
+        f = rng.uniform(0.2, 1.5, 3)
+        return 0.05 * np.sin(2 * np.pi * f * t[:, None] + rng.uniform(0, 6, 3))
+
+    train_m, val_m = [utt() for _ in range(4)], [utt() for _ in range(2)]
+    norm = fit_norm(train_m)
+    drop_value = ((0.0 - norm.mean) / norm.std).astype(np.float32)
+    train = WindowTable(train_m, norm, 50)
+    val_sets = fixed_sets(WindowTable(val_m, norm, 50), ["dropout", "gaussian"], drop_value,
+                          hop=10, seed=seed)
+    return train, val_sets, drop_value
+
+
+@pytest.mark.parametrize("lr, worse", [(3.0, True), (1e-3, False)], ids=["diverging", "sane"])
+def test_lowpass_training_never_keeps_an_epoch_worse_than_its_linear_start(lr, worse):
+    """The untrained low-pass design (the tuned linear filter) competes as epoch 0 and an
+    epoch worse than it on any validation noise kind is never kept: a training run that
+    only makes things worse returns the linear filter itself."""
+    import torch
+
+    from headsync.models.training.autoencoder import (
+        START_TOLERANCE,
+        AESpec,
+        Budget,
+        train_autoencoder,
+    )
+
+    torch.set_num_threads(1)
+    train, val_sets, drop_value = _window_data(3)
+    spec = AESpec(encoder=(150, 32, 8), lowpass=True, label="lp")
+    budget = Budget(max_epochs=3, max_seconds=60, patience=3, batch_size=64, lr=lr,
+                    examples_per_epoch=512)
+    res = train_autoencoder(spec, train, val_sets, drop_value, budget, seed=0)
+    assert res.model.spec.lowpass_sigma is not None  # tuned on the Gaussian-noise set
+    start = {k[4:]: v for k, v in res.initial.items() if k.startswith("val_")}
+    best = {k[4:]: v for k, v in res.best_record().items() if k.startswith("val_")}
+    assert all(best[k] <= start[k] * (1 + START_TOLERANCE) for k in start)
+    if worse:
+        assert res.best_epoch == 0
+        z = val_sets[0].noisy[:8]
+        with torch.no_grad():
+            np.testing.assert_allclose(res.model(z).numpy(), res.model.lowpass(z).numpy(),
+                                       atol=1e-6)

@@ -20,7 +20,6 @@ from headsync.controller.audio.conditioning import (
 from headsync.controller.cli import main as cli_main
 from headsync.controller.config import load_config
 from headsync.controller.metrics import (
-    _first_canonical_correlation,
     angular_speed,
     evaluate,
     hf_power_share,
@@ -32,6 +31,7 @@ from headsync.controller.metrics import (
     symmetrised_kl,
     windowed_sparc,
 )
+from headsync.controller.metrics.paper import _first_canonical_correlation
 from headsync.controller.motion_io import motion_csv_output, write_motion_csv
 from headsync.controller.pipeline import AudioFileStream, Frames, build_pipeline, read_wav
 from headsync.core.errors import InputError

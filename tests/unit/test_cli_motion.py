@@ -7,6 +7,7 @@ import sys
 
 import numpy as np
 import pytest
+import soundfile as sf
 
 from headsync.controller.cli import main
 from headsync.controller.motion_io import read_motion_csv, write_motion_csv, write_vad_csv
@@ -74,6 +75,72 @@ def test_noise_and_evaluate(tmp_path, motion_csv, capsys):
     assert "local_cca" in table and re.search(r"frames\s+500\n", table)
 
 
+SR = 16000
+
+
+def _bursts(seconds: float, seed: int = 0) -> np.ndarray:
+    """Loudness per 10 ms frame: syllable-like bursts of random level with pauses."""
+    rng = np.random.default_rng(seed)
+    env: list[float] = []
+    while len(env) < seconds * 100:
+        env += [rng.uniform(0.05, 0.5)] * int(rng.integers(25, 75))
+        env += [0.0] * int(rng.integers(10, 40))
+    return np.array(env[:int(seconds * 100)])
+
+
+def _speech_wav(path, env: np.ndarray, rate: int = 22050) -> None:
+    """A 22.05 kHz stereo tone following ``env``: evaluate resamples and downmixes it."""
+    n = int(len(env) / 100 * rate)
+    amp = np.interp(np.arange(n) / rate, np.arange(len(env)) / 100, env)
+    tone = amp * np.sin(2 * np.pi * 180 * np.arange(n) / rate)
+    sf.write(path, np.stack([tone, tone], 1), rate)
+
+
+def _shake_following(env: np.ndarray) -> np.ndarray:
+    """Yaw back and forth at 1.5 Hz, faster when ``env`` is louder (rotation vectors, rad)."""
+    speed = 40.0 * np.convolve(env, np.ones(15) / 15, mode="same")
+    direction = np.sign(np.sin(2 * np.pi * 1.5 * (np.arange(len(env)) + 0.5) / 100))
+    motion = 0.002 * np.random.default_rng(1).normal(size=(len(env), 3))
+    motion[:, 1] = np.radians(np.cumsum(speed * direction) / 100)
+    return motion
+
+
+def test_evaluate_with_audio_reports_how_each_motion_follows_the_speech(tmp_path, capsys):
+    env = _bursts(8.0)
+    wav = tmp_path / "speech.wav"
+    _speech_wav(wav, env)
+    ref, pred = tmp_path / "ref.csv", tmp_path / "pred.csv"
+    write_motion_csv(ref, _shake_following(env))
+    write_motion_csv(pred, head_motion(8.0, seed=3))  # moves, but whatever the speech does
+    assert main(["evaluate", str(ref), str(ref), "--audio", str(wav), "--json"]) == 0
+    same = json.loads(capsys.readouterr().out)
+    assert same["speed_envelope_corr"] == pytest.approx(1.0)
+    assert same["loudness_speed_corr_reference"] > 0.7
+    assert same["loudness_speed_corr_prediction"] == same["loudness_speed_corr_reference"]
+    assert 0.5 < same["speaking_share"] < 0.9
+    for key in ("angle_std_deg", "velocity_std_deg_s", "pause_over_speaking_velocity_std",
+                "power_share_above_5hz_percent"):
+        assert len(same[f"{key}_reference"]) == 3 and len(same[f"{key}_prediction"]) == 3
+    assert same["velocity_std_deg_s_reference"][1] > 5.0  # the yaw shake, in deg/s
+    assert main(["evaluate", str(ref), str(pred), "--audio", str(wav)]) == 0
+    table = capsys.readouterr().out
+    assert re.search(r"loudness_speed_corr_reference\s+0\.[7-9]", table)
+    assert re.search(r"angle_std_deg_prediction\s+\S+ / \S+ / \S+\n", table)
+    corr = float(re.search(r"speed_envelope_corr\s+(\S+)", table).group(1))
+    assert abs(corr) < 0.5
+
+
+def test_evaluate_with_audio_without_pauses_gives_null_ratios_in_json(tmp_path, capsys):
+    wav = tmp_path / "steady.wav"
+    _speech_wav(wav, np.full(600, 0.3))  # a steady tone: every frame is speaking
+    ref = tmp_path / "ref.csv"
+    write_motion_csv(ref, head_motion(6.0))
+    assert main(["evaluate", str(ref), str(ref), "--audio", str(wav), "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)  # strict JSON: no NaN
+    assert result["pause_over_speaking_velocity_std_reference"] == [None, None, None]
+    assert result["speaking_share"] == 1.0
+
+
 @pytest.mark.parametrize("argv, culprit", [
     (["filter", "--method", "mva", "MISSING.csv", "out.csv"], "MISSING.csv: file not found"),
     (["filter", "--method", "savgol", "--window", "10", "REF", "out.csv"], "savgol"),
@@ -82,14 +149,23 @@ def test_noise_and_evaluate(tmp_path, motion_csv, capsys):
     (["evaluate", "REF", "SHORT"], "differ by more than 1 s"),
     (["evaluate", "REF", "REF", "--vad", "SILENT"], "no speaking region"),
     (["filter", "--method", "mva", "BAD", "out.csv"], "BAD.csv:3: column 'ry'"),
+    (["evaluate", "REF", "REF", "--audio", "NOTAUDIO"], "NOTAUDIO.wav: unreadable WAV file"),
+    (["evaluate", "REF", "REF", "--audio", "SHORTWAV"], "SHORTWAV.wav: 2.01 s of audio, but "
+     "the motion is 6.00 s"),
+    (["evaluate", "REF", "REF", "--audio", "MISSING.wav"], "MISSING.wav: no such file"),
 ])
 def test_bad_input_exits_2_naming_the_culprit(tmp_path, motion_csv, capsys, argv, culprit):
     write_motion_csv(tmp_path / "SHORT.csv", head_motion(2.0))
     write_vad_csv(tmp_path / "SILENT.csv", np.zeros(600))
     (tmp_path / "BAD.csv").write_text("time,rx,ry,rz\n0,0,0,0\n0.01,0,nan,0\n")
+    (tmp_path / "NOTAUDIO.wav").write_text("time,rx,ry,rz\n0,0,0,0\n")  # a CSV named .wav
+    sf.write(tmp_path / "SHORTWAV.wav", 0.1 * np.ones(32000), SR)  # 2 s for a 6 s motion
     subst = {"REF": str(motion_csv), "SHORT": str(tmp_path / "SHORT.csv"),
              "SILENT": str(tmp_path / "SILENT.csv"), "BAD": str(tmp_path / "BAD.csv"),
-             "out.csv": str(tmp_path / "out.csv"), "MISSING.csv": str(tmp_path / "MISSING.csv")}
+             "out.csv": str(tmp_path / "out.csv"), "MISSING.csv": str(tmp_path / "MISSING.csv"),
+             "NOTAUDIO": str(tmp_path / "NOTAUDIO.wav"),
+             "SHORTWAV": str(tmp_path / "SHORTWAV.wav"),
+             "MISSING.wav": str(tmp_path / "MISSING.wav")}
     assert main([subst.get(a, a) for a in argv]) == 2
     err = capsys.readouterr().err
     assert culprit in err and len(err.strip().splitlines()) == 1

@@ -52,10 +52,13 @@ def test_frame_count_is_one_plus_samples_over_hop(n):
     assert log_energy(x).shape == (1 + n // 160,)
 
 
+PLAIN = FeatureConfig(cmn_time_s=0.0)  # plain MFCC, as librosa computes them
+
+
 @pytest.mark.parametrize("cfg", [
-    FeatureConfig(),
-    FeatureConfig(n_fft=1024, n_mels=64, n_mfcc=20, fmin_hz=0.0),
-    FeatureConfig(win_ms=20.0625, n_mels=26, fmax_hz=7600.0),  # odd window (321 samples)
+    PLAIN,
+    FeatureConfig(n_fft=1024, n_mels=64, n_mfcc=20, fmin_hz=0.0, cmn_time_s=0.0),
+    FeatureConfig(win_ms=20.0625, n_mels=26, fmax_hz=7600.0, cmn_time_s=0.0),  # 321 samples
 ], ids=["default", "nfft1024", "odd-window"])
 def test_matches_librosa(cfg):
     x = speechlike(2 * SR + 123)
@@ -68,7 +71,7 @@ def test_matches_librosa(cfg):
 def test_matches_librosa_on_float32_input_within_float32_rounding():
     x = speechlike(SR, seed=3).astype(np.float32)
     # librosa computes the STFT of float32 input in complex64; we always work in float64.
-    assert np.max(np.abs(mfcc(x) - librosa_mfcc(x.astype(np.float64), FeatureConfig()))) \
+    assert np.max(np.abs(mfcc(x, PLAIN) - librosa_mfcc(x.astype(np.float64), PLAIN))) \
         <= LIBROSA_ATOL
 
 
@@ -148,7 +151,7 @@ def test_frame_t_is_centred_on_sample_t_times_hop():
 
 def test_silence_and_sine_levels_are_what_a_user_reads():
     assert np.all(log_energy(np.zeros(SR)) == pytest.approx(-100.0))
-    sil = mfcc(np.zeros(SR))
+    sil = mfcc(np.zeros(SR), PLAIN)
     assert np.all(np.isfinite(sil))
     assert np.allclose(sil, sil[0])  # silence is constant, not noise from the floor
     t = np.arange(SR) / SR
@@ -168,3 +171,35 @@ def test_feature_config_is_reused_not_duplicated():
     cfg = dataclasses.replace(FeatureConfig(), n_mfcc=20)
     assert mfcc(speechlike(1600), cfg).shape == (11, 20)
     assert StreamingMfcc(cfg).n_mfcc == 20
+
+
+def test_microphone_level_and_colour_do_not_change_the_normalised_features():
+    """A quiet, bright microphone and a loud, dull one give the regressor the same frames
+    once the running mean has seen a few seconds of speech."""
+    from scipy.signal import lfilter
+
+    x = speechlike(8 * SR, seed=5)
+    quiet_bright = 0.05 * lfilter([1.0, -0.6], [1.0], x)
+    loud_dull = 0.9 * lfilter([1.0, 0.6], [1.0], x)
+    a, b = mfcc(quiet_bright), mfcc(loud_dull)
+    settled = slice(300, None)  # after 3 s (the time constant)
+    plain_gap = np.abs(mfcc(quiet_bright, PLAIN) - mfcc(loud_dull, PLAIN))[settled, 0]
+    gap = np.abs(a - b)[settled, 0]
+    assert np.median(plain_gap) > 50.0  # 25 dB of level moves c0 by about 160
+    assert np.median(gap) < 0.05 * np.median(plain_gap)
+
+
+def test_running_mean_is_level_invariant_and_streams_like_offline():
+    from headsync.controller.cepstral_mean import RunningCepstralMean
+
+    x = speechlike(3 * SR + 77, seed=8)
+    cfg = FeatureConfig()
+    x += 1e-3 * np.random.default_rng(1).standard_normal(len(x))  # no band on the log floor
+    np.testing.assert_allclose(mfcc(0.1 * x, cfg), mfcc(x, cfg), atol=0.05)
+    stage = StreamingMfcc(cfg)
+    rows = np.concatenate([stage.push(c) for c in np.array_split(x, 17)] + [stage.flush()])
+    np.testing.assert_allclose(rows, mfcc(x, cfg), atol=2e-3)
+    cmn = RunningCepstralMean(3.0, 13)
+    frames, energy = np.random.default_rng(0).normal(size=(500, 13)), np.linspace(-60, -10, 500)
+    parts = [cmn.push(frames[a:b], energy[a:b]) for a, b in ((0, 1), (1, 250), (250, 500))]
+    np.testing.assert_allclose(np.concatenate(parts), cmn.offline(frames, energy), atol=1e-5)

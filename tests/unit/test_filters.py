@@ -18,6 +18,7 @@ from headsync.controller.filters import (
     moving_average,
     savitzky_golay,
 )
+from headsync.controller.filters.fir import edge_normalised_gaussian_matrix
 from headsync.controller.filters.matching import match_hf_share
 from headsync.controller.metrics import hf_power_share
 from headsync.controller.stream import run_stream, split_chunks
@@ -94,3 +95,41 @@ def test_matching_rule_finds_window_and_sigma_of_equal_hf_share():
     m = match_hf_share(raw, target)
     assert m.gaussian_sigma == pytest.approx(5.0, rel=0.05)
     assert abs(m.mva_share - target) < 0.3 * target
+
+
+# --- the windowed Gaussian of the autoencoder's low-pass design --------------------------------
+
+
+@pytest.mark.parametrize("window, sigma", [(41, 3.0), (50, 1.7), (9, 0.8)])
+def test_edge_normalised_gaussian_rows_sum_to_one_and_keep_a_constant(window, sigma):
+    g = edge_normalised_gaussian_matrix(window, sigma)
+    assert g.shape == (window, window)
+    np.testing.assert_allclose(g.sum(axis=1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(g @ np.full(window, 0.3), 0.3, atol=1e-12)
+    assert np.all(g >= 0)
+
+
+def test_edge_normalised_gaussian_centre_row_is_the_fir_gaussian_kernel():
+    """Away from the window's edges the matrix is the centred Gaussian filter: the centre row
+    of a 41-frame window is gaussian(3)'s kernel with its radius at the window's half."""
+    g = edge_normalised_gaussian_matrix(41, 3.0)
+    np.testing.assert_allclose(g[20], gaussian(3.0, truncate=20 / 3.0).kernel, atol=1e-12)
+    x = SIGNAL[:41]
+    np.testing.assert_allclose(g[20] @ x, gaussian(3.0, truncate=20 / 3.0).offline(x)[20],
+                               atol=1e-12)
+
+
+def test_edge_normalised_gaussian_is_one_sided_at_the_window_end():
+    """The last row averages only frames before it (a half Gaussian): no padding, no
+    look-ahead past the window, which is what the low-latency layout's last rows use."""
+    sigma = 2.0
+    g = edge_normalised_gaussian_matrix(50, sigma)
+    half = np.exp(-0.5 * (np.arange(49, -1, -1) / sigma) ** 2)
+    np.testing.assert_allclose(g[-1], half / half.sum(), atol=1e-12)
+    np.testing.assert_allclose(g[0], g[-1][::-1], atol=1e-12)
+
+
+@pytest.mark.parametrize("window, sigma", [(0, 1.0), (5, 0.0), (5, -1.0)])
+def test_edge_normalised_gaussian_refuses_bad_arguments(window, sigma):
+    with pytest.raises(ValueError):
+        edge_normalised_gaussian_matrix(window, sigma)

@@ -118,6 +118,19 @@ def test_a_long_file_is_decoded_a_second_at_a_time(tmp_path):
     assert sum(sizes) == n_out(30 * rate, rate)
 
 
+@pytest.mark.parametrize("channels", [1, 2])
+def test_pcm16_wav_blocks_are_libsndfiles_float_samples(tmp_path, channels):
+    # PCM16 WAV is read as int16 and scaled: the floats libsndfile's own conversion gives.
+    x = np.random.default_rng(channels).integers(-32768, 32768, (3 * SR + 11, channels))
+    x[:2] = [[-32768], [32767]]  # full scale both ways
+    sf.write(tmp_path / "a.wav", x.astype(np.int16), SR, subtype="PCM_16")
+    raw, _ = sf.read(tmp_path / "a.wav", dtype="float64", always_2d=True)
+    with AudioReader(tmp_path / "a.wav") as reader:
+        got = np.concatenate(list(reader.chunks()))
+    np.testing.assert_array_equal(got, raw.mean(axis=1).astype(np.float32))
+    assert raw[0, 0] == -1.0 and raw[1, 0] == 32767 / 32768
+
+
 def test_nan_in_a_streamed_float_file_is_repaired_before_resampling(tmp_path, caplog):
     rate = 22050
     x = 0.3 * np.sin(2 * np.pi * 200 * np.arange(3 * rate) / rate)

@@ -247,6 +247,18 @@ def test_default_config_and_profiles_build_a_mapper():
         np.testing.assert_allclose(out, np.tile(mapper.neutral_pose, (10, 1)))
 
 
+def _reference(mapper: HeadMapper) -> HeadMapper:
+    """A twin of ``mapper`` that runs the limiter's per-frame recursion on every frame."""
+    slow = HeadMapper(mapper.mapping, mapper.profile, 1.0 / mapper.dt)
+    slow._vectorised = False
+    return slow
+
+
+def _same_state(a: HeadMapper, b: HeadMapper) -> bool:
+    return (a._y, a._v, a._x_prev, a._silent, a._fade, a._frame) == \
+        (b._y, b._v, b._x_prev, b._silent, b._fade, b._frame)
+
+
 @settings(max_examples=25, deadline=None)
 @given(seed=st.integers(0, 10_000), scale=st.sampled_from([0.01, 0.3, 3.0]),
        sizes=st.lists(st.integers(1, 60), min_size=1, max_size=12))
@@ -255,9 +267,112 @@ def test_vectorised_fast_path_equals_the_per_frame_limiter(seed, scale, sizes):
     n = sum(sizes) + 5
     motion = np.cumsum(rng.normal(0, scale * 0.01, (n, 3)), axis=0)  # from gentle to wild
     fast = HeadMapper(mapping(), profile())
-    slow = HeadMapper(mapping(), profile())
-    slow._passes = lambda *args: False  # always the per-frame loop
+    slow = _reference(fast)
     got = np.concatenate([fast.push(c) for c in split_chunks(motion, sizes)])
     want = np.concatenate([slow.push(c) for c in split_chunks(motion, sizes)])
     assert np.array_equal(got, want)
-    assert fast._y == slow._y and fast._v == slow._v and fast._x_prev == slow._x_prev
+    assert _same_state(fast, slow)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000), sizes=st.lists(st.integers(1, 150), min_size=1, max_size=8),
+       jerk=st.sampled_from([0.0, 0.002, 0.02]), steps=st.integers(0, 4))
+def test_limit_hits_amid_passing_frames_give_the_per_frame_limiter_output(seed, sizes, jerk,
+                                                                          steps):
+    # What speech-driven motion looks like to the limiter: smooth motion that passes, with
+    # the acceleration limit hit now and then (jerk), steps that need a catch-up, and a
+    # joint driven onto its limit (tilt and roll here reach their +-0.6 / 0.5 rad).
+    rng = np.random.default_rng(seed)
+    n = sum(sizes)
+    t = np.arange(n) / RATE
+    joints = np.stack([0.3 * np.sin(2 * np.pi * 0.4 * t), 0.7 * np.sin(2 * np.pi * 0.3 * t),
+                       0.2 * np.sin(2 * np.pi * 0.9 * t)], axis=1)
+    joints += np.cumsum(rng.normal(0, jerk, (n, 3)), axis=0) * (rng.random((n, 3)) < 0.1)
+    for _ in range(steps):
+        at = int(rng.integers(0, n))
+        joints[at:] += rng.normal(0, 0.3, 3)
+    idle = IdleConfig(enabled=True, silence_s=0.3, amplitude_rad=0.05)
+    cfg = mapping(max_velocity_rad_s=2.5, max_acceleration_rad_s2=50.0, idle=idle)
+    fast = HeadMapper(cfg, profile(limits=(1.2, 0.6, 0.5)), RATE)
+    slow = _reference(fast)
+    speaking = np.repeat(rng.random(n // 37 + 1) < 0.6, 37)[:n]
+    got, want, start = [], [], 0
+    for chunk in split_chunks(joints_to_rotvec(joints), sizes):
+        flags = speaking[start:start + len(chunk)]
+        got.append(fast.push(chunk, flags))
+        want.append(slow.push(chunk, flags))
+        start += len(chunk)
+    assert np.array_equal(np.concatenate(got), np.concatenate(want))
+    assert _same_state(fast, slow)
+
+
+@pytest.mark.parametrize("block", [7, 100, 1000])
+def test_braking_before_a_joint_limit_gives_the_per_frame_limiter_output(block):
+    # Each joint speeds up gently (12 rad/s^2) and runs on at constant speed past its limit:
+    # no acceleration hit until the clip, so only the "near a joint limit" test can see
+    # that the output has to brake before it.
+    t = np.arange(1000) / RATE
+    ramp = 2.4 * np.clip(t - 0.1, 0.0, None)  # 2.4 rad/s from about 0.1 s on ...
+    ramp[t < 0.2] = 6.0 * t[t < 0.2] ** 2     # ... after 0.2 s of acceleration
+    ramp = np.minimum(ramp, 1.45)
+    joints = np.stack([ramp, 0.6 * ramp, -0.5 * ramp], axis=1)  # past 1.2, 0.6 and -0.5
+    fast = HeadMapper(mapping(max_velocity_rad_s=3.0, max_acceleration_rad_s2=60.0),
+                      profile())
+    slow = _reference(fast)
+    rotvec = joints_to_rotvec(joints)
+    got = np.concatenate([fast.push(c) for c in split_chunks(rotvec, [block] * 10)])
+    want = np.concatenate([slow.push(c) for c in split_chunks(rotvec, [block] * 10)])
+    assert np.array_equal(got, want)
+    assert _same_state(fast, slow)
+    targets = np.clip(rotvec_to_joints(rotvec), fast.lo, fast.hi)
+    braked = np.flatnonzero(np.any(want != targets, axis=1))
+    assert braked.size and np.all(braked > 20)  # no start-up catch-up: it braked, late on
+
+
+def test_a_nan_target_holds_the_head_where_the_last_good_frame_put_it():
+    x = rest_start(300)
+    rotvec = joints_to_rotvec(x)
+    rotvec[100:103] = np.nan
+    rotvec[0, 2] = np.inf  # a broken first frame holds the previous output (neutral)
+    fast = HeadMapper(mapping(), profile())
+    slow = _reference(fast)
+    out = fast.push(rotvec)
+    np.testing.assert_array_equal(out, slow.push(rotvec))
+    assert _same_state(fast, slow)
+    assert np.all(np.isfinite(out))
+    np.testing.assert_array_equal(out[100:103], np.repeat(out[99:100], 3, axis=0))
+
+
+def _envelope_per_frame(mapper: HeadMapper, speaking: np.ndarray) -> np.ndarray:
+    """The idle envelope as the per-frame recursion the mapper's docstring describes."""
+    env = np.empty(len(speaking))
+    silent, fade = mapper._silent, mapper._fade
+    for i, s in enumerate(speaking.tolist()):
+        if s:
+            silent = 0
+            fade = max(0.0, fade - mapper._fade_out_step)
+        else:
+            silent += 1
+            fade = (min(1.0, fade + mapper._fade_in_step) if silent >= mapper._silence_frames
+                    else max(0.0, fade - mapper._fade_out_step))
+        env[i] = fade
+    mapper._silent, mapper._fade = silent, fade
+    return env
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000), run=st.integers(1, 400),
+       sizes=st.lists(st.integers(1, 300), min_size=1, max_size=10))
+def test_idle_envelope_is_the_per_frame_recursion_bit_for_bit(seed, run, sizes):
+    idle = IdleConfig(enabled=True, silence_s=0.5, amplitude_rad=0.05)
+    fast = HeadMapper(MappingConfig(idle=idle), profile(), RATE)
+    slow = HeadMapper(MappingConfig(idle=idle), profile(), RATE)
+    rng = np.random.default_rng(seed)
+    n = sum(sizes)
+    speaking = np.repeat(rng.random(n // run + 1) < 0.5, run)[:n]
+    start = 0
+    for size in sizes:
+        flags = speaking[start:start + size]
+        np.testing.assert_array_equal(fast._envelope(flags), _envelope_per_frame(slow, flags))
+        assert (fast._silent, fast._fade) == (slow._silent, slow._fade)
+        start += size

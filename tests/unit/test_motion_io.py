@@ -1,9 +1,13 @@
 """Motion CSV and OpenFace readers: round trip, resampling, errors naming file and line."""
 
+import csv
+import io
+
 import numpy as np
 import pytest
 
 from headsync.controller.motion_io import (
+    MotionCsvWriter,
     read_motion_csv,
     read_openface_csv,
     read_vad_csv,
@@ -19,6 +23,41 @@ def test_round_trip(tmp_path):
     write_motion_csv(tmp_path / "m.csv", m)
     assert np.allclose(read_motion_csv(tmp_path / "m.csv"), m, atol=1e-8)
     assert (tmp_path / "m.csv").read_text().splitlines()[0] == "time,rx,ry,rz"
+
+
+def _csv_rows_text(values: np.ndarray, header: tuple[str, ...], fs: float, t0: float) -> str:
+    """The text row-by-row csv.writer gives (how MotionCsvWriter wrote it before)."""
+    fh = io.StringIO()
+    w = csv.writer(fh)
+    w.writerow(header)
+    times = t0 + np.arange(len(values)) / fs
+    w.writerows([f"{t:.6f}", f"{a:.9g}", f"{b:.9g}", f"{c:.9g}"]
+                for t, (a, b, c) in zip(times.tolist(), values.tolist(), strict=True))
+    return fh.getvalue()
+
+
+@pytest.mark.parametrize("sizes, fs, t0", [
+    ([100] * 30, 100.0, 0.0),
+    ([1, 0, 7, 5000, 3], 100.0, 12.345),  # a block longer than one format call
+    ([33, 67], 30.0, -1.5),
+])
+def test_writer_text_is_csv_writers_text_for_any_blocks(sizes, fs, t0):
+    rng = np.random.default_rng(len(sizes))
+    values = rng.normal(0, 0.2, (sum(sizes), 3))
+    edge = [0.0, -0.0, 1.0, -1e-300, 5e-324, 1.7976931348623157e308, 999999999.5, 1e-5,
+            123456789.0, 0.1, -2.5e-7, 3.0]
+    values.flat[:len(edge)] = edge
+    header = ("time", "pan", "tilt", "roll")
+    fh = io.StringIO()
+    w = MotionCsvWriter(fh, header=header, fs=fs, t0=t0)
+    start = 0
+    for n in sizes:
+        w.write(values[start:start + n])
+        start += n
+    assert w.rows == len(values)
+    # Row times continue from block to block exactly as one array's times would, so the
+    # reference is one csv.writer call over the whole array.
+    assert fh.getvalue() == _csv_rows_text(values, header, fs, t0)
 
 
 def test_other_rates_are_resampled_to_100_hz(tmp_path):

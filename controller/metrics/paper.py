@@ -176,15 +176,28 @@ def _local_cca_sum(ref: np.ndarray, pred: np.ndarray, window: int, hop: int
     if n <= window:  # one window, as long as the region
         c = _first_canonical_correlation(ref, pred)
         return (c, 1) if np.isfinite(c) else (0.0, 0)
+    return _batched_window_sum(ref, pred, window, hop, _first_cc_batch)
+
+
+def _window_batches(ref: np.ndarray, pred: np.ndarray, window: int, hop: int
+                    ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """(k, window, d) stacks of the ``window``-frame windows every ``hop`` frames, in batches
+    of ``_CCA_BATCH`` windows (views: nothing is copied until a batch is centred)."""
     from numpy.lib.stride_tricks import sliding_window_view
 
-    # (windows, d, window) views: nothing is copied until a batch is centred
     wr = sliding_window_view(ref, window, axis=0)[::hop]
     wp = sliding_window_view(pred, window, axis=0)[::hop]
-    total, count = 0.0, 0
     for i in range(0, len(wr), _CCA_BATCH):
-        batch = _first_cc_batch(np.swapaxes(wr[i:i + _CCA_BATCH], 1, 2),
-                                np.swapaxes(wp[i:i + _CCA_BATCH], 1, 2))
+        yield (np.swapaxes(wr[i:i + _CCA_BATCH], 1, 2),
+               np.swapaxes(wp[i:i + _CCA_BATCH], 1, 2))
+
+
+def _batched_window_sum(ref: np.ndarray, pred: np.ndarray, window: int, hop: int,
+                        per_window) -> tuple[float, int]:
+    """(sum, count) of the finite values ``per_window`` gives the windows, batch by batch."""
+    total, count = 0.0, 0
+    for wr, wp in _window_batches(ref, pred, window, hop):
+        batch = per_window(wr, wp)
         ok = np.isfinite(batch)
         total += float(batch[ok].sum())
         count += int(ok.sum())
@@ -202,6 +215,51 @@ def local_cca(reference: np.ndarray, prediction: np.ndarray, window: int = 50,
     """
     ref, pred = _pair(reference, prediction)
     total, count = _local_cca_sum(ref, pred, window, hop)
+    return total / count if count else 0.0
+
+
+def _axis_pearson_batch(x: np.ndarray, y: np.ndarray, rtol: float = 1e-9) -> np.ndarray:
+    """Mean over axes of the per-axis Pearson correlations of each window of (k, window, d)
+    stacks. An axis constant in either window (std within ``rtol`` of its level: rounding
+    only) has no correlation and is left out of its window's mean; NaN if every axis is."""
+    xc = x - x.mean(axis=1, keepdims=True)
+    yc = y - y.mean(axis=1, keepdims=True)
+    sx = np.sqrt(np.mean(xc * xc, axis=1))
+    sy = np.sqrt(np.mean(yc * yc, axis=1))
+    ok = (sx > rtol * np.abs(x).max(axis=1)) & (sy > rtol * np.abs(y).max(axis=1))
+    cov = np.mean(xc * yc, axis=1)
+    r = np.clip(cov / np.where(ok, sx * sy, 1.0), -1.0, 1.0)
+    defined = ok.sum(axis=1)
+    out = np.full(len(x), np.nan)
+    np.divide(np.where(ok, r, 0.0).sum(axis=1), defined, out=out, where=defined > 0)
+    return out
+
+
+def _local_pearson_sum(ref: np.ndarray, pred: np.ndarray, window: int, hop: int
+                       ) -> tuple[float, int]:
+    """(sum, count) of the defined per-window mean axis correlations of one region."""
+    n = len(ref)
+    if n < 2:
+        return 0.0, 0
+    if n <= window:  # one window, as long as the region (as local CCA)
+        c = float(_axis_pearson_batch(ref[None], pred[None])[0])
+        return (c, 1) if np.isfinite(c) else (0.0, 0)
+    return _batched_window_sum(ref, pred, window, hop, _axis_pearson_batch)
+
+
+def local_pearson(reference: np.ndarray, prediction: np.ndarray, window: int = 50,
+                  hop: int = 25) -> float:
+    """Mean over ``window``-frame windows every ``hop`` frames of the per-window mean of the
+    per-axis Pearson correlations (pitch with pitch, yaw with yaw, roll with roll).
+
+    The same windows as :func:`local_cca`, but each axis is compared only with the same axis
+    and the sign counts: a head nodding when the reference shakes scores near 0 here, while
+    the first canonical correlation finds the best combination of axes and is never
+    negative. An axis constant in either window is left out of that window's mean; windows
+    with no defined axis are left out; if no window is defined the result is 0.0.
+    """
+    ref, pred = _pair(reference, prediction)
+    total, count = _local_pearson_sum(ref, pred, window, hop)
     return total / count if count else 0.0
 
 
@@ -350,7 +408,9 @@ def evaluate(reference: np.ndarray, prediction: np.ndarray, vad: np.ndarray | No
     MSE, normalised MSE, KL and the >5 Hz shares are pooled over the selected frames; local
     CCA and SPARC are computed per speaking region (windows do not straddle a pause; without
     ``vad`` the whole input is one region): each region's value, averaged weighted by
-    region length. Local CCA of a region is the mean over its 0.5 s windows. SPARC of a
+    region length. Local CCA of a region is the mean over its 0.5 s windows of the first
+    canonical correlation (:func:`local_cca`), local Pearson the mean over the same windows
+    of the per-axis Pearson correlations (:func:`local_pearson`). SPARC of a
     region is :func:`windowed_sparc`: a region up to ``SPARC_WINDOW_S`` long is measured
     whole (the paper's per-region SPARC), a longer one (and a long input without ``vad``) as
     the mean over its 5 s windows; it is reported as an absolute value (as the paper reports
@@ -374,13 +434,13 @@ def evaluate(reference: np.ndarray, prediction: np.ndarray, vad: np.ndarray | No
         "mse": pooled["mse"],
         "normalised_mse": pooled["normalised_mse"],
         "local_cca": weighted(lambda r: local_cca(ref[r], pred[r])),
+        "local_pearson": weighted(lambda r: local_pearson(ref[r], pred[r])),
         "symmetrised_kl": pooled["symmetrised_kl"],
         "sparc_reference": weighted(lambda r: abs(windowed_sparc(ref[r], fs))),
         "sparc_prediction": weighted(lambda r: abs(windowed_sparc(pred[r], fs))),
         "hf_share_reference": pooled["hf_share_reference"],
         "hf_share_prediction": pooled["hf_share_prediction"],
     }
-
 
 def _pair(reference: np.ndarray, prediction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     ref = np.asarray(reference, dtype=float)
@@ -392,3 +452,4 @@ def _pair(reference: np.ndarray, prediction: np.ndarray) -> tuple[np.ndarray, np
     if ref.shape != pred.shape:
         raise ValueError(f"reference {ref.shape} and prediction {pred.shape} differ in shape")
     return ref, pred
+
