@@ -17,7 +17,7 @@ help: ## list the targets
 
 setup: $(STAMP) ## create .venv, install Debian packages and headsync with its extras
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml Makefile
 	@missing=$$(for p in $(DEB_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
 	if [ -n "$$missing" ]; then \
 	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
@@ -31,6 +31,9 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PY_SYS) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e ".[$(EXTRAS)]"
+	@# byte-code up front: with PYTHONDONTWRITEBYTECODE set (as on our CI machines) every
+	@# command would otherwise compile its modules again (0.1-0.2 s of each start)
+	$(PY) -m compileall -q core controller firmware_bridge sim models config >/dev/null
 	touch $(STAMP)
 
 test: setup ## run the test suite (the CI gate)

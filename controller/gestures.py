@@ -14,7 +14,8 @@ as much as a person. This stage gives the variance back, per axis:
   amplitude follows the regressor's second output, the predicted motion activity (the
   head's speed, deg/s), ``gesture_deg`` std at the corpus's mean activity.
 
-The processes have unit variance by construction and start stationary; the gains are fitted
+The processes have unit variance by construction and start at rest (the sway grows in over
+about a second, so a stream does not start with a jump); the gains are fitted
 in training (``models/training/gestures.py``) so that the output has the spread and the speed
 of the corpus's motion on validation speakers (in the regressor's card, key ``gestures``).
 The output is a pure function of the input, the seed and the activity: streaming (any
@@ -74,15 +75,16 @@ class GestureParams:
                              f"be > 0, got {tau} and {mean}")
         drift, gesture = numbers("drift_deg", _AXES), numbers("gesture_deg", _AXES)
         gain = numbers("mean_gain", _AXES)
-        return cls(mean_gain=(gain[0], gain[1], gain[2]), drift_deg=(drift[0], drift[1], drift[2]), drift_tau_s=tau,
+        return cls(mean_gain=(gain[0], gain[1], gain[2]),
+                   drift_deg=(drift[0], drift[1], drift[2]), drift_tau_s=tau,
                    gesture_deg=(gesture[0], gesture[1], gesture[2]), band_hz=(lo, hi),
                    activity_mean=mean)
 
     def to_card(self) -> dict[str, Any]:
         """The card's ``gestures`` table."""
-        return {"mean_gain": list(self.mean_gain), "drift_deg": list(self.drift_deg), "drift_tau_s": self.drift_tau_s,
-                "gesture_deg": list(self.gesture_deg), "band_hz": list(self.band_hz),
-                "activity_mean": self.activity_mean}
+        return {"mean_gain": list(self.mean_gain), "drift_deg": list(self.drift_deg),
+                "drift_tau_s": self.drift_tau_s, "gesture_deg": list(self.gesture_deg),
+                "band_hz": list(self.band_hz), "activity_mean": self.activity_mean}
 
 
 def band_pass_taps(band_hz: tuple[float, float], taps: int = FIR_TAPS,
@@ -134,16 +136,14 @@ class GestureSampler:
         self.reset()
 
     def reset(self) -> None:
-        """Start a new stream: the same seed again, both processes drawn stationary."""
+        """Start a new stream: the same seed again, both processes at rest."""
         self._rng = np.random.default_rng(self.seed)
-        # Warm-up: the band-pass history and 10 time constants of drift, so that the first
-        # frame is as likely as any other (no calm start that then grows).
-        self._history = self._rng.standard_normal((FIR_TAPS - 1, _AXES))
-        warm = int(10 * self.params.drift_tau_s * FRAME_RATE_HZ)
-        w = self._rng.standard_normal((warm, _AXES)) * self._gain_in
-        s1 = one_pole(w, self._pole, np.zeros(_AXES))
-        self._stage1 = s1[-1].copy()
-        self._stage2 = one_pole(s1, self._pole, np.zeros(_AXES))[-1].copy()
+        # At rest, not drawn stationary: a stream starts with the head where the mean puts
+        # it, and the sway grows in over about a second, instead of a jump of a few degrees
+        # to a random pose at the first frame.
+        self._history = np.zeros((FIR_TAPS - 1, _AXES))
+        self._stage1 = np.zeros(_AXES)
+        self._stage2 = np.zeros(_AXES)
         self._ready = np.zeros((0, 2 * _AXES))  # drift (3) and band (3) made ahead
 
     def _generate(self, m: int) -> None:

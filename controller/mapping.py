@@ -414,7 +414,8 @@ class HeadMapper:
         idle = self._idle(n, flags)
         self.last_idle = idle
         self._frame += n
-        x = self._hold_non_finite(self.targets(rotvec) + idle)
+        with np.errstate(invalid="ignore"):  # a NaN frame is held below, not warned about
+            x = self._hold_non_finite(self.targets(rotvec) + idle)
         return self._limit(np.clip(x, self.lo, self.hi))
 
     def _hold_non_finite(self, x: np.ndarray) -> np.ndarray:

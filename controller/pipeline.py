@@ -6,8 +6,9 @@
 Each push returns the frames that became final, with every per-frame quantity aligned on the
 same frame numbers (:class:`Frames`): the capture time of the audio sample at the frame's
 centre, the frame's log energy and speaking flag, the regressor's raw rotation vector, the
-filtered rotation vector and the joint targets. Raw motion and energy are held until the
-filter releases the same frame, so the runtime and the telemetry never re-align anything.
+filtered rotation vector (with the gesture sampler applied) and the joint targets. Raw
+motion, activity and energy are held until the filter releases the same frame, so the
+runtime and the telemetry never re-align anything.
 
 Capture time: ``push(samples, t_capture)`` gives the capture time of the block's first
 sample; frame t is centred on sample ``t * hop``, so its time is the capture time of that
@@ -70,7 +71,8 @@ class Frames:
         energy: (n,) log energy (dB) of each frame's audio.
         speaking: (n,) the voice-activity flag the mapper used.
         raw: (n, 3) regressor output, rotation vectors (rad).
-        filtered: (n, 3) after the motion filter (rad).
+        filtered: (n, 3) after the motion filter and the gesture sampler (rad): the head
+            motion the mapper maps.
         targets: (n, 3) joint targets pan, tilt, roll (rad).
     """
 
@@ -255,7 +257,7 @@ class Pipeline:
 
     def _motion(self, mfcc_rows: np.ndarray, energy: np.ndarray, final: bool,
                 t0: float) -> Frames:
-        """Run MFCC rows through regressor, filter and mapper; assemble the frames."""
+        """Run MFCC rows through regressor, filter, gestures and mapper; assemble the frames."""
         if len(energy):
             self._energy = np.concatenate([self._energy, energy])
         raw, activity = self._regress(mfcc_rows, final)

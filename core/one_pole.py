@@ -24,19 +24,36 @@ def one_pole(v: np.ndarray, pole: float, prev: float | np.ndarray = 0.0) -> np.n
     ``pole**i * cumsum(v * pole**-i)`` plus the carried output, with chunks short enough that
     ``pole**-i`` stays below 4, so it matches lfilter to float rounding (about 1e-15), and a
     signal processed in pieces (carrying the last output) matches one call to the same
-    rounding.
+    rounding. All whole chunks are evaluated at once (only the carried output, one value per
+    chunk, is a Python loop), so a second of 16 kHz audio is one cumsum, not 22.
     """
     v = np.asarray(v, dtype=np.float64)
-    n_chunk = chunk_length(pole)
-    powers = pole ** np.arange(min(n_chunk, len(v)) + 1)
-    if v.ndim == 2:
-        powers = powers[:, None]
+    n = len(v)
     y = np.empty_like(v)
+    if n == 0:
+        return y
+    n_chunk = chunk_length(pole)
+    powers = pole ** np.arange(min(n_chunk, n) + 1)
+    tail = v.shape[1:]
+    axes = (1,) * len(tail)
     last = np.asarray(prev, dtype=np.float64)
-    for start in range(0, len(v), n_chunk):
-        seg = v[start:start + n_chunk]
-        m = len(seg)
-        p = powers[:m]
-        y[start:start + m] = p * np.cumsum(seg / p, axis=0) + powers[1:m + 1] * last
-        last = y[start + m - 1]
+    full = n // n_chunk
+    if full:
+        # within a chunk p * cumsum(seg / p) does not depend on the carried output
+        seg = v[:full * n_chunk].reshape((full, n_chunk, *tail))
+        p = powers[:n_chunk].reshape((1, n_chunk, *axes))
+        base = p * np.cumsum(seg / p, axis=1)
+        carried = np.empty((full, *tail))
+        p_end = powers[n_chunk]
+        for c in range(full):
+            carried[c] = last
+            last = base[c, -1] + p_end * last
+        carry = powers[1:n_chunk + 1].reshape((1, n_chunk, *axes))
+        y[:full * n_chunk] = (base + carry * carried[:, None]).reshape((-1, *tail))
+    start = full * n_chunk
+    if start < n:
+        m = n - start
+        p = powers[:m].reshape((m, *axes))
+        y[start:] = p * np.cumsum(v[start:] / p, axis=0) + \
+            powers[1:m + 1].reshape((m, *axes)) * last
     return y

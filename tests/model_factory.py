@@ -85,9 +85,9 @@ def write_regressor(folder: Path, name: str = "regressor", *, n_mfcc: int = 13, 
     }
     if activity:
         card["activity_norm"] = {"mean": [1.5], "std": [0.5]}
-        card["gestures"] = {"mean_gain": [1.5, 1.2, 2.0], "drift_deg": [1.0, 1.5, 1.2], "drift_tau_s": 2.0,
-                            "gesture_deg": [0.8, 1.0, 0.6], "band_hz": [0.5, 3.0],
-                            "activity_mean": 4.0}
+        card["gestures"] = {"mean_gain": [1.5, 1.2, 2.0], "drift_deg": [1.0, 1.5, 1.2],
+                            "drift_tau_s": 2.0, "gesture_deg": [0.8, 1.0, 0.6],
+                            "band_hz": [0.5, 3.0], "activity_mean": 4.0}
     path.with_suffix(".json").write_text(json.dumps(card, indent=1))
     return path, module, card
 

@@ -12,8 +12,9 @@ that frame (edge padding), so the first and last windows are full.
 Weights: with ``L = keep_stop - keep_start`` kept rows, row i gets
 ``0.5 - 0.5*cos(2*pi*(i + 0.5)/L) + WEIGHT_FLOOR``. In paper mode (W = 50, hop 25, all rows
 kept) the Hann parts of the two windows over a frame sum to exactly 1, so the floor only
-matters at the ends; with hop = L each frame is covered by exactly one window, and with the
-shipped low-latency card (hop 2, rows 44..49 kept, L = 6) by three.
+matters at the ends; with hop = L each frame is covered by exactly one window (the shipped
+low-latency card: hop 2, rows 44..45 kept, L = 2), and with hop 2 over rows 44..49 (L = 6) by
+three.
 
 Look-ahead: frame t is final once the last window whose kept rows contain t is complete,
 which is ``W - 1 - keep_start`` frames later (49 frames = 490 ms in paper mode, 5 frames in

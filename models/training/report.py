@@ -34,7 +34,7 @@ def _load(path: Path) -> dict | None:
         return None
 
 
-def _f(v: float, nd: int = 3) -> str:
+def _f(v: float | None, nd: int = 3) -> str:
     if v is None or (isinstance(v, float) and not np.isfinite(v)):
         return "n/a"
     return f"{v:.{nd}f}"
@@ -323,6 +323,8 @@ def _filters_section(results: dict) -> str:
                      _f(r["hf_share_prediction"], 4), spread])
     bp = results["baseline_params"]
     la = results["lookahead"]
+    # results saved before the layout was recorded: the layout of that time
+    ll_layout = la.get("low_latency_layout", {"hop_frames": 2, "keep_start": 44, "keep_stop": 50})
     ll_rows = []
     for name, r in results["low_latency"].items():
         ll_rows.append([name, _f(r["normalised_mse"]), _f(r["mse_deg2"], 2),
@@ -365,8 +367,9 @@ def _filters_section(results: dict) -> str:
         f"Look-ahead (algorithmic): MFCC {la['mfcc_ms']:.1f} ms + regressor "
         f"{la['regressor_frames']['low_latency']} frames + post-filter "
         f"{la['postfilter_frames']['low_latency']} frames = **{la['low_latency_ms']:.1f} ms** "
-        f"(paper mode {la['paper_ms']:.1f} ms). Post-filter layout: window 50, hop 2, rows "
-        "44..49 kept and overlap-added (each frame from three windows).", "",
+        f"(paper mode {la['paper_ms']:.1f} ms). Post-filter layout: window 50, hop "
+        f"{ll_layout['hop_frames']}, rows {ll_layout['keep_start']}.."
+        f"{ll_layout['keep_stop'] - 1} kept and overlap-added.", "",
         _table(["mode", "nMSE", "MSE (deg²)", "local CCA", "local Pearson", "KL", "|SPARC|",
                 "look-ahead (ms)"], ll_rows)])
 
@@ -490,6 +493,16 @@ def _real_speech_clip_table(real_speech: dict, mode: str) -> str:
     return _table(header, rows)
 
 
+def _shown_path(path: str) -> str:
+    """A shipped folder as its path in the repository (``sim/assets/speech``), else as is."""
+    from headsync.core.resources import package_dir
+
+    try:
+        return "sim/" + Path(path).resolve().relative_to(package_dir("sim").resolve()).as_posix()
+    except ValueError:
+        return path
+
+
 def real_speech_section(real_speech: dict | None) -> str:
     """The "Real speech" section: how the motion follows recorded speech, against people.
 
@@ -522,7 +535,8 @@ def real_speech_section(real_speech: dict | None) -> str:
     parts = [
         head, "",
         f"How the motion follows real recorded human speech: the {n} clips of "
-        f"`{real_speech['speech_dir']}` ({total_s:.0f} s, sources and licences in SOURCES.md "
+        f"`{_shown_path(real_speech['speech_dir'])}` ({total_s:.0f} s, sources and licences "
+        "in SOURCES.md "
         "beside them), each run through the runtime's offline prediction (what `headsync "
         "predict` runs, filter of the config) in both modes, and measured with the "
         "definitions of `models/reference/speech_coupling.json`, next to the people's "
@@ -717,15 +731,16 @@ def designs_section(test: dict | None, real_speech: dict | None) -> str:
     if test is None and real is None:
         return (f"{head}\n\nNot measured (run `headsync report`; `headsync report "
                 "--real-speech-only --designs` measures the real-speech half).")
-    source = test or real["designs"]
+    source = test if test is not None else (real or {})["designs"]
     gain = source.get("variance_gain")
     gain_text = "not measured" if gain is None else " / ".join(f"{g:.2f}" for g in gain)
     parts = [
         head, "",
         "The same shipped models, three ways of turning the regressor's output into head "
         "motion: **regressor mean only** (the post-filter's output, `gestures.enabled = "
-        "false`); **mean + gesture sampler** (`controller/gestures.py`: seeded drift and "
-        "activity-scaled gestures"
+        "false`); **mean + gesture sampler** (`controller/gestures.py`: the mean scaled so "
+        "that its speed is the truth's, plus a seeded sway and activity-scaled gestures for "
+        "the rest of the spread"
         + (f", config seed {test['seed']}, scale {test['scale']:g}" if test else "")
         + "); **GV**: the mean "
         "scaled per axis about the mean pose by gains that give it the truth's spread on the "

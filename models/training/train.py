@@ -509,7 +509,7 @@ def _postfilter_selection_record(pfs: _PostfilterChoice) -> dict:
         k: {"val_nmse": {kk: round(vv, 5) for kk, vv in pfs.scores[k].items()},
             "val_mean": float(np.mean(list(pfs.scores[k].values()))),
             "epochs": r.best_epoch, "seconds": round(r.seconds, 1), "stopped": r.stopped,
-            "architecture": r.model.spec.describe(), "params": count_parameters(r.model)}
+            "architecture": _ae_spec(r).describe(), "params": count_parameters(r.model)}
         for k, r in pfs.results.items()}
     record["chosen"] = pfs.chosen
     return record
@@ -591,6 +591,14 @@ def _export_regressors(inp: _Inputs, regs: _Regressors, errors: _RegressorErrors
                                 "onnx_vs_torch": diffs, "bytes": path.stat().st_size}
 
 
+def _ae_spec(result: TrainResult) -> AESpec:
+    """The spec a trained autoencoder carries (with its tuned low-pass sigma)."""
+    model = result.model
+    if not isinstance(model, DenoisingAE):
+        raise TypeError(f"not a post-filter model: {type(model).__name__}")
+    return model.spec
+
+
 def _export_postfilters(inp: _Inputs, pfs: _Postfilters, out: Path, cand_dir: Path,
                         summary: TrainSummary) -> None:
     """Export both post-filters (and the paper's design when another won, for the report's
@@ -609,7 +617,7 @@ def _export_postfilters(inp: _Inputs, pfs: _Postfilters, out: Path, cand_dir: Pa
         path = export.export_onnx(res.model, folder / f"{name}.onnx", WINDOW * 3)
         real = table.clean_windows(table.grid(10)[:512]).reshape(-1, WINDOW * 3)
         diffs = export.verify_export(res.model, path, real, seed=inp.seed)
-        trained = res.model.spec  # the spec with its tuned low-pass sigma
+        trained = _ae_spec(res)  # the spec with its tuned low-pass sigma
         export.write_card(path, export.postfilter_card(
             architecture=trained.describe(), window=layout["window"], hop=layout["hop"],
             keep_start=layout["keep_start"], keep_stop=layout["keep_stop"],

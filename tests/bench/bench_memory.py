@@ -1,8 +1,7 @@
 """Peak memory of the batch commands on long inputs: bounded by design, not by input length.
 
-Each figure is the peak resident set (``ru_maxrss``) of one ``headsync`` child process, read
-from :func:`os.wait4` when it ends (the child's own rusage, so one large run does not mask
-the next, as ``RUSAGE_CHILDREN``'s running maximum would).
+Each figure is the peak resident set of one ``headsync`` command run in a child process,
+as the child reports it at exit (``VmHWM``; see ``_PEAK_WRAPPER`` for why not its rusage).
 
 - ``predict`` on 60 min of speech: the audio is read in blocks and the rows are written as
   they come, so the peak is imports + models + a few seconds of buffers.
@@ -19,7 +18,6 @@ Inputs are generated in a temporary folder: the long WAV repeats ``sim/assets/sa
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 import tempfile
@@ -27,8 +25,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-from tests.bench.bench_startup import _command
 
 SAMPLE = Path(__file__).resolve().parents[2] / "sim" / "assets" / "sample_speech.wav"
 PREDICT_60MIN_MB = 300.0
@@ -66,22 +62,34 @@ def _long_motion(path: Path, frames: int, seed: int, chunk: int = 200_000) -> No
                        delimiter=",")
 
 
-def _peak_rss_mb(argv: list[str], cwd: Path) -> tuple[float, float]:
-    """(peak RSS in MB, wall time in s) of one child process; it must succeed."""
+# The CLI run in a child process that reports its own peak (VmHWM, per address space) at
+# exit. Not the child's rusage: Linux carries the parent's resident size at fork into the
+# child's ru_maxrss across exec, so a bench process that has loaded MuJoCo and torch by then
+# (270 MB) would be measured instead of the command.
+_PEAK_WRAPPER = (
+    "import sys\n"
+    "from headsync.controller.cli import main\n"
+    "code = main(sys.argv[2:])\n"
+    "hwm = next(l for l in open('/proc/self/status') if l.startswith('VmHWM'))\n"
+    "open(sys.argv[1], 'w').write(hwm.split()[1])\n"
+    "sys.exit(code)\n")
+
+
+def _peak_rss_mb(args: list[str], cwd: Path) -> tuple[float, float]:
+    """(peak RSS in MB, wall time in s) of ``headsync ARGS`` in a child process; it must
+    succeed."""
+    report = cwd / "peak_kib.txt"
     t0 = time.perf_counter()
-    proc = subprocess.Popen(argv, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    _, status, usage = os.wait4(proc.pid, 0)
+    proc = subprocess.run([sys.executable, "-c", _PEAK_WRAPPER, str(report), *args], cwd=cwd,
+                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, check=False)
     wall = time.perf_counter() - t0
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    err = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
     if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(argv[-4:])}: exit {proc.returncode}: {err[-500:]}")
-    kib = usage.ru_maxrss if sys.platform != "darwin" else usage.ru_maxrss / 1024
-    return kib / 1024.0, wall
+        err = proc.stderr.decode(errors="replace")
+        raise RuntimeError(f"{' '.join(args[-4:])}: exit {proc.returncode}: {err[-500:]}")
+    return int(report.read_text()) / 1024.0, wall
 
 
 def run() -> list[dict]:
-    cmd = _command()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)
@@ -89,7 +97,7 @@ def run() -> list[dict]:
         for label, seconds in (("10 min", 600), ("60 min", 3600), ("2 h", 7200)):
             wav = d / f"speech_{seconds}.wav"
             _long_wav(wav, seconds)
-            predict[label] = _peak_rss_mb([*cmd, "predict", wav.name, "out.csv"], d)
+            predict[label] = _peak_rss_mb(["predict", wav.name, "out.csv"], d)
             if seconds != 3600:  # the 60 min file is kept for `run` below
                 wav.unlink()
         mb, wall = predict["60 min"]
@@ -104,12 +112,12 @@ def run() -> list[dict]:
         ref, pred = d / "ref.csv", d / "pred.csv"
         _long_motion(ref, EVAL_FRAMES, seed=1)
         _long_motion(pred, EVAL_FRAMES, seed=2)
-        mb, wall = _peak_rss_mb([*cmd, "evaluate", ref.name, pred.name, "--json"], d)
+        mb, wall = _peak_rss_mb(["evaluate", ref.name, pred.name, "--json"], d)
         rows.append({"name": "peak RSS: evaluate on 2 M frames", "value": mb, "unit": "MB",
                      "target": f"<= {EVALUATE_2M_MB:g}", "ok": mb <= EVALUATE_2M_MB,
                      "detail": f"{wall:.1f} s"})
 
-        mb, wall = _peak_rss_mb([*cmd, "run", "--input", "speech_3600.wav", "--duration", "2",
+        mb, wall = _peak_rss_mb(["run", "--input", "speech_3600.wav", "--duration", "2",
                                  "--backend", "dry-run", "--telemetry", "", "--quiet"], d)
         rows.append({"name": "peak RSS: run --duration 2 on a 60 min file", "value": mb,
                      "unit": "MB", "target": f"<= {PREDICT_60MIN_MB:g}",

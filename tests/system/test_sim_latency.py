@@ -57,7 +57,9 @@ def _run(tmp_path, mode: str) -> dict:
     assert abs(onset_s - LEAD_SILENCE_S) < 0.1
     k_on = round(onset_s * 100)               # frame of the speech onset
     rest, after = slice(k_on - 150, k_on - 80), k_on - 80  # settled, before any anticipation
+    # no idle sway and no gesture sway: the head rests until the speech moves it
     config = shipped_models_config({"mapping": {"idle": {"enabled": False}},
+                                    "gestures": {"enabled": False},
                                     "runtime": {"ramp_s": 0.2}})
     profile = tuned_xl430()
     dt = 1.0 / config.runtime.control_rate_hz
@@ -105,7 +107,7 @@ def test_head_moves_when_the_latency_accounting_says(tmp_path, mode) -> None:
     assert np.median(r["latency_ms"]) == pytest.approx(runtime.command_delay_s * 1e3,
                                                        abs=TOLERANCE_MS)
     assert runtime.delay_s == pytest.approx(runtime.command_delay_s + 0.02)  # stiff: 21 ms
-    assert 0.0 < r["servo_ms"] < 60.0
+    assert 0.0 <= r["servo_ms"] < 60.0  # written its lag early, the head may leave on time
     error_ms = (r["measured"] - r["predicted"]) * 1e3
     assert abs(error_ms) <= TOLERANCE_MS, (
         f"{mode}: head moved {r['onset_to_motion_ms']:.0f} ms after the speech onset, "

@@ -198,7 +198,7 @@ def test_design_motions_add_the_seeded_samples_and_scale_about_the_centre(gestur
     m = design_motions(filtered, acts, sampler, np.array([2.0, 1.0, 0.5]), np.full(3, 0.01))
     assert m["mean"] is filtered
     # each utterance is one stream from the seed, as the runtime runs one file
-    np.testing.assert_allclose(m["gestures"][1] - filtered[1], sampler.offline(acts[1]),
+    np.testing.assert_allclose(m["gestures"][1], sampler.offline(filtered[1], acts[1]),
                                rtol=0, atol=1e-15)
     np.testing.assert_allclose(m["gv"][0], 0.01)
     np.testing.assert_allclose(m["gv"][1], np.tile([-0.03, -0.01, 0.0], (200, 1)), atol=1e-15)

@@ -106,13 +106,15 @@ def test_model_cards_have_the_design_fields_and_fit_their_graphs(quick, name):
 
 
 def test_regressor_card_normalisation_is_the_mfcc_statistics_of_the_train_speakers(quick):
-    from headsync.controller.features import mfcc
-    from headsync.models.training.loaders import read_wav
+    from headsync.models.training.data import featurise
+    from headsync.models.training.loaders import augment_corpus, load_corpus
 
     c = card(quick["out"], "regressor")
     train = quick["corpus_meta"]["splits"]["train"]
-    feats = np.concatenate([mfcc(read_wav(w), FeatureConfig())
-                            for s in train for w in sorted((quick["corpus"] / s).glob("*.wav"))])
+    # the train speakers' recordings and the one augmented copy of each that --quick adds
+    raw = augment_corpus(load_corpus(quick["corpus"]), 1, seed=0)
+    feats = np.concatenate([featurise(r, FeatureConfig()).mfcc for r in raw.recordings
+                            if r.speaker in train])
     np.testing.assert_allclose(c["input_norm"]["mean"], feats.mean(axis=0), rtol=1e-3,
                                atol=1e-3)
     np.testing.assert_allclose(c["input_norm"]["std"], feats.std(axis=0), rtol=1e-2)
@@ -136,7 +138,7 @@ def test_regressor_cards_carry_the_activity_output_and_the_fitted_gesture_sample
     assert OnnxModel(quick["out"] / f"{name}.onnx", "regressor").card.output_size == 4
     params = GestureParams.from_card(c["gestures"], name)
     assert max(params.drift_deg + params.gesture_deg) > 0.1  # the residual was not nothing
-    assert c["gestures"]["fit"]["residual_std_deg"]
+    assert c["gestures"]["fit"]["truth_std_deg"]
 
 
 @pytest.mark.parametrize("name", SHIPPED)

@@ -16,8 +16,8 @@ from headsync.controller.pipeline import build_pipeline
 from headsync.core.errors import InputError
 from tests.model_factory import write_config, write_postfilter, write_regressor
 
-PARAMS = GestureParams(mean_gain=(1.5, 1.2, 2.0), drift_deg=(1.0, 1.5, 1.2), drift_tau_s=2.0, gesture_deg=(0.8, 1.0, 0.6),
-                       band_hz=(0.5, 3.0), activity_mean=4.0)
+PARAMS = GestureParams(mean_gain=(1.5, 1.2, 2.0), drift_deg=(1.0, 1.5, 1.2), drift_tau_s=2.0,
+                       gesture_deg=(0.8, 1.0, 0.6), band_hz=(0.5, 3.0), activity_mean=4.0)
 
 
 def activity_track(n: int, seed: int = 0) -> np.ndarray:
@@ -68,12 +68,13 @@ def test_a_lively_voice_moves_the_head_faster_than_a_pause():
     np.testing.assert_allclose(still.std(axis=0), PARAMS.drift_deg, rtol=0.25)
 
 
-def test_samples_are_smooth_and_start_stationary():
+def test_samples_are_smooth_and_start_at_rest():
     act = np.full(30_000, PARAMS.activity_mean)
     deg = samples(GestureSampler(PARAMS, seed=4), act)
     assert hf_power_share(deg) < 0.001  # no > 5 Hz jitter for the servos to chase
-    first, rest = deg[:1000].std(axis=0), deg[5000:].std(axis=0)
-    assert np.all(first > 0.3 * rest)  # no calm start that then grows
+    assert np.abs(deg[0]).max() < 0.05  # no jump to a random pose at the first frame
+    first, rest = deg[100:300].std(axis=0), deg[5000:].std(axis=0)
+    assert np.all(first > 0.3 * rest)  # grown in within a second or two
 
 
 def test_the_mean_motion_is_scaled_by_the_fitted_gain_and_scale_zero_leaves_it_alone():
