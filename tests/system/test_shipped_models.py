@@ -72,7 +72,7 @@ def test_low_latency_mean_motion_still_beats_the_mean_pose_on_pitch(test_speaker
 def test_with_gestures_the_head_moves_as_much_as_the_speakers_did(test_speakers, tmp_path,
                                                                   mode):
     _, spread = predicted_against_truth(test_speakers, mode, tmp_path)
-    # measured 1.34 / 1.02 / 1.18 (paper), 1.18 / 0.83 / 1.14 (low-latency)
+    # measured 1.33 / 1.03 / 1.17 (paper), 1.21 / 0.89 / 1.16 (low-latency)
     assert np.all((spread > 0.7) & (spread < 1.5)), spread
 
 
