@@ -505,7 +505,8 @@ def augmented_copies(rec: Recording, n: int, seed: int) -> list[Recording]:
         rng = np.random.default_rng(np.random.SeedSequence([seed, key, k]))
         copies.append(dataclasses.replace(
             rec, name=f"{rec.name}{AUGMENTED_TAG}{k}", vad=vad,
-            audio=augment(rec.audio, SAMPLE_RATE_HZ, rng)))
+            audio=augment(rec.audio, SAMPLE_RATE_HZ, rng),
+            path=f"{rec.path} (augmented copy {k})"))  # what the conditioning's notes name
     return copies
 
 
