@@ -261,6 +261,11 @@ class OnnxModel:
             raise RuntimeFailure(f"{self.path}: inference failed: {exc}") from exc
 
 
+# Feature settings added after cards began recording the features, with the value every
+# model trained before had: a card without the key was trained so.
+FEATURES_BEFORE_THEY_WERE_RECORDED = {"cmn_time_s": 0.0}
+
+
 def check_features(card: ModelCard, features: FeatureConfig, model_path: Path) -> None:
     """Refuse a regressor trained on other MFCCs than the config computes.
 
@@ -273,7 +278,11 @@ def check_features(card: ModelCard, features: FeatureConfig, model_path: Path) -
             f"size {card.input_size} = {card.context_frames} frames x {card.n_mfcc}), but the "
             f"config has features.n_mfcc = {features.n_mfcc} (input size "
             f"{card.context_frames * features.n_mfcc})")
-    for key, value in card.features.items():
+    # a card from before a setting existed was trained as that setting's "off" value
+    trained = dict(card.features)
+    for key, value in FEATURES_BEFORE_THEY_WERE_RECORDED.items():
+        trained.setdefault(key, value)
+    for key, value in trained.items():
         if not hasattr(features, key):
             continue  # a card written by a newer trainer may record more than we configure
         ours = getattr(features, key)

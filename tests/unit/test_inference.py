@@ -170,6 +170,24 @@ def test_model_trained_on_other_features_is_refused(tmp_path):
         load_regressor(cfg)
 
 
+def test_a_model_from_before_the_cepstral_mean_is_refused_with_the_setting_to_use(tmp_path):
+    """Its card records no cmn_time_s: it was trained on plain MFCCs, which the default
+    config no longer computes, so it must not run on them silently."""
+    from dataclasses import asdict
+
+    from headsync.controller.config import FeatureConfig
+
+    folder = tmp_path / "m"
+    features = asdict(FeatureConfig())
+    del features["cmn_time_s"]
+    path, _, _ = write_regressor(folder, features=features)
+    pf, _, _ = write_postfilter(folder)
+    with pytest.raises(InputError, match=r"trained with features\.cmn_time_s = 0\.0, the "
+                                         r"config has features\.cmn_time_s = 3\.0"):
+        load_regressor(_config(tmp_path, path, pf))
+    assert load_regressor(_config(tmp_path, path, pf, "[features]\ncmn_time_s = 0.0\n"))
+
+
 def test_broken_card_values_are_named(tmp_path):
     folder = tmp_path / "m"
     path, _, card = write_regressor(folder)
