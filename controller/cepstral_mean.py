@@ -40,6 +40,7 @@ class RunningCepstralMean:
     def __init__(self, time_constant_s: float, n_coefficients: int) -> None:
         if time_constant_s <= 0:
             raise ValueError(f"time_constant_s must be > 0, got {time_constant_s}")
+        self.time_constant_s = time_constant_s
         self.pole = math.exp(-1.0 / (time_constant_s * FRAME_RATE_HZ))
         self.n_coefficients = n_coefficients
         self.reset()
@@ -62,7 +63,5 @@ class RunningCepstralMean:
 
     def offline(self, mfcc: np.ndarray, log_energy_db: np.ndarray) -> np.ndarray:
         """The offline twin: the whole utterance from a fresh state."""
-        twin = RunningCepstralMean.__new__(RunningCepstralMean)
-        twin.pole, twin.n_coefficients = self.pole, self.n_coefficients
-        twin.reset()
-        return twin.push(mfcc, log_energy_db)
+        return RunningCepstralMean(self.time_constant_s, self.n_coefficients).push(
+            mfcc, log_energy_db)

@@ -13,7 +13,6 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.signal import butter, sosfiltfilt
 
 from headsync.controller.gestures import (
     GestureParams,
@@ -21,29 +20,23 @@ from headsync.controller.gestures import (
     drift_pole,
     drift_unit_gain,
 )
+from headsync.controller.metrics import lowpass_angles_deg, motion_speed_deg_s
 from headsync.core.rates import FRAME_RATE_HZ
 
 FS = float(FRAME_RATE_HZ)
-SPEED_LOWPASS_HZ = 5.0
 ACTIVITY_BLOCK_S = 0.25
 DRIFT_TAU_S = 0.5  # seconds per one-pole stage: sway of about a second, visible in short clips
 MAX_MEAN_GAIN = 3.0  # the regressor's mean is never amplified beyond this (its errors grow too)
 BAND_HZ = (0.5, 3.0)
 
 
-def lowpassed_deg(motion_rad: np.ndarray) -> np.ndarray:
-    """Motion in degrees, 4th-order zero-phase Butterworth low-pass at 5 Hz."""
-    deg = np.rad2deg(np.asarray(motion_rad, dtype=np.float64))
-    if len(deg) < 30:  # too short for the zero-phase filter's padding
-        return deg
-    sos = butter(4, SPEED_LOWPASS_HZ, fs=FS, output="sos")
-    return sosfiltfilt(sos, deg, axis=0)
-
-
 def activity_target(motion_rad: np.ndarray) -> np.ndarray:
-    """``log1p`` of the 250 ms mean speed (deg/s) of the 5 Hz low-passed motion, (n,)."""
-    vel = np.gradient(lowpassed_deg(motion_rad), axis=0) * FS
-    speed = np.linalg.norm(vel, axis=1)
+    """``log1p`` of the 250 ms mean speed (deg/s) of the 5 Hz low-passed motion, (n,).
+
+    The speed is the speech-coupling measures' (:func:`controller.metrics.motion_speed_deg_s`),
+    so what the regressor learns is what the report measures.
+    """
+    speed = motion_speed_deg_s(motion_rad, FS)
     k = round(ACTIVITY_BLOCK_S * FS)
     kernel = np.ones(k) / k
     smooth = np.convolve(np.pad(speed, (k // 2, k - 1 - k // 2), mode="edge"), kernel, "valid")
@@ -65,8 +58,8 @@ def _centred_lowpassed(motions: list[np.ndarray]) -> tuple[np.ndarray, np.ndarra
     """Pooled (position, velocity) of the 5 Hz low-passed motions, each about its mean."""
     pos, vel = [], []
     for m in motions:
-        x = lowpassed_deg(m)
-        x -= x.mean(axis=0)
+        x = lowpass_angles_deg(m, FS)
+        x -= x.mean(axis=0)  # about the filtered mean, as the low-pass's edges move it a little
         pos.append(x)
         vel.append(np.gradient(x, axis=0) * FS)
     return np.concatenate(pos), np.concatenate(vel)
