@@ -47,19 +47,24 @@ class RunningCepstralMean:
 
     def reset(self) -> None:
         """Forget the speech seen so far (a new stream)."""
-        self._sum = np.zeros(self.n_coefficients)
-        self._weight = 0.0
+        # The running weighted sums of the coefficients, and of the weights in the last column.
+        self._sums = np.zeros(self.n_coefficients + 1)
 
     def push(self, mfcc: np.ndarray, log_energy_db: np.ndarray) -> np.ndarray:
         """Normalise (m, n_coefficients) frames with their (m,) log energies (dB)."""
         x = np.asarray(mfcc, dtype=np.float64)
         if not len(x):
             return np.asarray(mfcc, dtype=np.float32).reshape(0, self.n_coefficients)
-        w = np.power(10.0, (np.asarray(log_energy_db, dtype=np.float64) - _REFERENCE_DB) / 10.0)
-        sums = one_pole(x * w[:, None], self.pole, self._sum)
-        weights = one_pole(w, self.pole, self._weight)
-        self._sum, self._weight = sums[-1].copy(), float(weights[-1])
-        return (x - sums / weights[:, None]).astype(np.float32)
+        weighted = np.empty((len(x), self.n_coefficients + 1))
+        w = weighted[:, -1]
+        np.subtract(log_energy_db, _REFERENCE_DB, out=w, dtype=np.float64)
+        w /= 10.0
+        np.power(10.0, w, out=w)
+        np.multiply(x, w[:, None], out=weighted[:, :-1])
+        # One recursion for both sums: one set of numpy calls per (often 2-4 frame) push.
+        sums = one_pole(weighted, self.pole, self._sums)
+        self._sums = sums[-1].copy()
+        return (x - sums[:, :-1] / sums[:, -1:]).astype(np.float32)
 
     def offline(self, mfcc: np.ndarray, log_energy_db: np.ndarray) -> np.ndarray:
         """The offline twin: the whole utterance from a fresh state."""

@@ -25,6 +25,7 @@ import numpy as np
 
 from headsync.controller.cepstral_mean import RunningCepstralMean
 from headsync.controller.config import FeatureConfig
+from headsync.core.arrays import overlapping_rows
 from headsync.core.rates import SAMPLE_RATE_HZ
 
 # The log floor of the power (librosa's amin): silence gives 10*log10(1e-10) = -100 dB.
@@ -279,14 +280,11 @@ class StreamingMfcc:
             return np.zeros((0, self.n_mfcc), np.float32)
         first = self._t * a.hop - a.before - self._buf_start
         if first < 0 or first + (k - 1) * a.hop + a.win > len(self._buf):
-            # as_strided below does not bounds-check: never let a logic slip read past the end
             raise AssertionError("StreamingMfcc buffer does not cover the frames to emit")
         if k == 1:  # the real-time case (one frame per 10 ms block): a slice is cheapest
             views = self._buf[first:first + a.win][None]
         else:
-            views = np.lib.stride_tricks.as_strided(
-                self._buf[first:], shape=(k, a.win),
-                strides=(a.hop * self._buf.strides[0], self._buf.strides[0]), writeable=False)
+            views = overlapping_rows(self._buf[first:], k, a.win, a.hop)
         out, self.last_log_energy = a.frames(views)
         if self._cmn is not None:
             out = self._cmn.push(out, self.last_log_energy)

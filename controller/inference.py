@@ -24,8 +24,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
 
+from headsync.core.arrays import overlapping_rows
 from headsync.core.errors import InputError, RuntimeFailure
 
 if TYPE_CHECKING:
@@ -395,7 +395,7 @@ class RegressorStage:
         else:
             flat = np.ascontiguousarray(buf[: count + self.width - 1]).reshape(-1)
             stacked = np.ascontiguousarray(
-                sliding_window_view(flat, self.width * self.n_mfcc)[:: self.n_mfcc])
+                overlapping_rows(flat, count, self.width * self.n_mfcc, self.n_mfcc))
         y = self.model.run(stacked).astype(np.float64)
         if self._activity_norm is not None:
             mean, std = self._activity_norm

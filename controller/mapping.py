@@ -52,6 +52,10 @@ from headsync.core.rates import FRAME_RATE_HZ
 EULER_SEQUENCE = "YXZ"  # intrinsic: pan (y), then tilt (x'), then roll (z'')
 IDLE_FADE_IN_S = 1.5   # idle sway eases in slowly: a sudden start would look like a twitch
 IDLE_FADE_OUT_S = 0.3  # and gets out of the way quickly when speech-driven motion returns
+# Pushes of at most this many frames (the live low-latency hops) run the idle envelope frame
+# by frame in Python floats: at that size cheaper than its vectorised form's numpy calls,
+# and the same recursion, float for float.
+PER_FRAME_MAX_FRAMES = 8
 # Idle sway per joint: (relative amplitude, period as a multiple of period_s, phase) of two
 # sinusoids. Incommensurate periods (golden ratio) keep the pattern from visibly repeating;
 # relative amplitudes of each joint sum to <= 1, so the peak stays within amplitude_rad.
@@ -94,17 +98,18 @@ def rotvec_to_joints(rotvec: np.ndarray) -> np.ndarray:
     # to float rounding (tests/unit/test_mapping.py compares them). Unit quaternion first, with
     # the series of sin(t/2)/t near zero as scipy uses:
     # (Written out for few numpy calls: the mapper runs this on every pipeline push.)
-    theta = np.sqrt(np.add.reduce(r * r, axis=1))  # np.linalg.norm(r, axis=1), same floats
+    x, y, z = r.T
+    theta = np.sqrt(x * x + y * y + z * z)  # np.linalg.norm(r, axis=1), same floats
     half = 0.5 * theta
     small = theta < 1e-3
-    with np.errstate(invalid="ignore", divide="ignore"):
-        if small.any():
-            t2 = theta * theta
-            scale = np.where(small, 0.5 - t2 / 48.0 + t2 * t2 / 3840.0,
-                             np.sin(half) / np.where(small, 1.0, theta))
-        else:
-            scale = np.sin(half) / theta
-    x, y, z = (r * scale[:, None]).T
+    if small.any():
+        t2 = theta * theta
+        # sin(t/2) / t with the zeros divided by 1: no division warning to silence
+        scale = np.where(small, 0.5 - t2 / 48.0 + t2 * t2 / 3840.0,
+                         np.sin(half) / np.where(small, 1.0, theta))
+    else:
+        scale = np.sin(half) / theta
+    x, y, z = x * scale, y * scale, z * scale
     w = np.cos(half)
     xx = x * x
     # Entries of R = R_y(pan) R_x(tilt) R_z(roll) that the decomposition reads:
@@ -116,18 +121,21 @@ def rotvec_to_joints(rotvec: np.ndarray) -> np.ndarray:
     r10 = 2.0 * (x * y + w * z)
     r11 = 1.0 - 2.0 * (xx + z * z)
     cos_tilt = np.hypot(r10, r11)
-    tilt = np.arctan2(-r12, cos_tilt) + 0.0  # + 0.0: no -0.0 at rest (it prints as "-0")
-    pan = np.arctan2(r02, r22)
-    roll = np.arctan2(r10, r11)
+    joints = np.empty((len(r), 3))
+    pan, tilt, roll = joints.T
+    np.arctan2(r02, r22, out=pan)
+    np.arctan2(-r12, cos_tilt, out=tilt)
+    tilt += 0.0  # no -0.0 at rest (it prints as "-0")
+    np.arctan2(r10, r11, out=roll)
     # Gimbal lock (tilt at +-90 deg, far outside any neck's range): like scipy, roll = 0 and
     # the whole turn about the vertical goes to pan (R00 = cos(pan), R20 = -sin(pan)).
     lock = cos_tilt < 1e-9
     if lock.any():
         r00 = 1.0 - 2.0 * (y * y + z * z)
         r20 = 2.0 * (x * z - w * y)
-        pan = np.where(lock, np.arctan2(-r20, r00), pan)
-        roll = np.where(lock, 0.0, roll)
-    return np.stack([pan, tilt, roll], axis=1)
+        pan[lock] = np.arctan2(-r20, r00)[lock]
+        roll[lock] = 0.0
+    return joints
 
 
 def joints_to_rotvec(joints: np.ndarray) -> np.ndarray:
@@ -213,6 +221,10 @@ class HeadMapper:
         """Idle offsets (n, 3) for the next n frames; advances the silence state."""
         if not self.idle_enabled:
             return np.zeros((n, 3))
+        if self._fade == 0.0 and speaking.all():
+            # Speech with the sway faded out, as in most pushes: what the envelope gives.
+            self._silent = 0
+            return np.zeros((n, 3))
         env = self._envelope(speaking)
         if not env.any():
             # Faded out, as while speaking: zeros, as when idle is off, instead of the sway
@@ -235,6 +247,8 @@ class HeadMapper:
         of steps of one sign stays clamped.
         """
         n = len(speaking)
+        if n <= PER_FRAME_MAX_FRAMES:
+            return self._envelope_per_frame(speaking)
         count = np.arange(1, n + 1)
         # Silent frames counted at each frame: since the last speech frame, or continuing the
         # count carried from the previous push when no speech came yet.
@@ -258,6 +272,22 @@ class HeadMapper:
             fade = float(env[stop - 1])
         self._silent, self._fade = int(silent[-1]), fade
         return env
+
+    def _envelope_per_frame(self, speaking: np.ndarray) -> np.ndarray:
+        """:meth:`_envelope` as its per-frame recursion, in Python floats (short pushes)."""
+        silent, fade = self._silent, self._fade
+        env = []
+        for flag in speaking.tolist():
+            if flag:
+                silent = 0
+                fade = max(0.0, fade - self._fade_out_step)
+            else:
+                silent += 1
+                fade = (min(1.0, fade + self._fade_in_step) if silent >= self._silence_frames
+                        else max(0.0, fade - self._fade_out_step))
+            env.append(fade)
+        self._silent, self._fade = silent, fade
+        return np.array(env)
 
     # Tests set this False to run the per-frame limiter on every frame (the reference).
     _vectorised = True

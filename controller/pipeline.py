@@ -28,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
+from bisect import bisect_right
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -60,6 +61,9 @@ STAGES = ("mfcc", "regressor", "filter", "gestures", "mapper")
 # blocks large enough that per-call overheads vanish (a quarter less time than one-second
 # blocks on 5 minutes) and memory stays bounded (about 20 MB of temporaries).
 PREDICT_BLOCK_SAMPLES = 10 * SAMPLE_RATE_HZ
+# Up to this many frames per push (a live hop) per-frame bookkeeping runs on Python lists:
+# cheaper than numpy's per-call overhead at that size.
+_FEW_FRAMES = 8
 
 
 @dataclass
@@ -129,14 +133,23 @@ class _Clock:
         """Capture times of frames ``first .. first + count - 1`` (their centre samples)."""
         if count <= 0:
             return np.zeros(0)
-        samples = (first + np.arange(count)) * self.hop
-        starts = np.asarray(self.starts)
         # The block holding each sample; a centre past the last sample (the end padding)
         # extends the last block's clock.
-        which = np.clip(np.searchsorted(starts, samples, side="right") - 1, 0, len(starts) - 1)
-        out = np.asarray(self.times)[which] + (samples - starts[which]) / self.rate
+        last_block = len(self.starts) - 1
+        if count <= _FEW_FRAMES:
+            # A live hop: bisect on the lists (the same floats as the arrays below).
+            which_list = [min(max(bisect_right(self.starts, s) - 1, 0), last_block)
+                          for s in range(first * self.hop, (first + count) * self.hop, self.hop)]
+            out = np.array([self.times[b] + ((first + i) * self.hop - self.starts[b]) / self.rate
+                            for i, b in enumerate(which_list)])
+            keep = which_list[-1]
+        else:
+            samples = (first + np.arange(count)) * self.hop
+            starts = np.asarray(self.starts)
+            which = np.clip(np.searchsorted(starts, samples, side="right") - 1, 0, last_block)
+            out = np.asarray(self.times)[which] + (samples - starts[which]) / self.rate
+            keep = int(which[-1])
         # Forget blocks before the oldest sample still to be timed.
-        keep = int(which[-1])
         del self.starts[:keep], self.times[:keep]
         return out
 
