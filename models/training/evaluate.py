@@ -36,6 +36,7 @@ from headsync.core.rates import FRAME_RATE_HZ
 from headsync.models.training.data import Dataset, Norm, Utterance
 from headsync.models.training.designs import evaluate_designs
 from headsync.models.training.measures import concat_with_breaks, spread_in_speech
+from headsync.models.training.sharper import sharper_test_motion
 
 if TYPE_CHECKING:
     from headsync.controller.stream import Stage
@@ -148,13 +149,12 @@ def _best_linear(clean: list[np.ndarray], noisy: list[np.ndarray], var: np.ndarr
             "gaussian_best_sigma": float(s_best), "gaussian_best_nmse": gau[s_best]}
 
 
-def denoising(utts: list[Utterance], ae_filters: dict, norm: Norm) -> dict:
-    """The paper's two noise types on clean test motion, filtered by each post-filter and by
-    the best moving average / Gaussian filter (searched on the same test data, which favours
-    the baselines)."""
+def denoising(clean: list[np.ndarray], ae_filters: dict, norm: Norm) -> dict:
+    """The paper's two noise types on clean test motion (one (n, 3) array per utterance),
+    filtered by each post-filter and by the best moving average / Gaussian filter (searched
+    on the same test data, which favours the baselines)."""
     from headsync.controller.noise import dropout_noise, gaussian_noise
 
-    clean = [u.motion for u in utts]
     ref = np.concatenate(clean)
     var = ref.var(axis=0)
     out = {}
@@ -305,7 +305,9 @@ def evaluate_models(ds: Dataset, models_dir: Path, candidates_dir: Path | None =
     ae_filters = {"ProposedF": ae, "LowLatencyF": ae_ll}
     if paper_ae is not None:
         ae_filters["PaperAE"] = paper_ae
-    den = denoising(utts, ae_filters, norm)
+    den = denoising([u.motion for u in utts], ae_filters, norm)
+    sharper, den_sharper = sharper_test_motion([u.motion for u in utts])
+    den_sharper["rows"] = denoising(sharper, ae_filters, norm)
     designs = evaluate_designs(
         ds, utts, {"paper": (proposed, acts, reg),
                     "low-latency": (proposed_ll, acts_ll, reg_ll)},
@@ -344,6 +346,7 @@ def evaluate_models(ds: Dataset, models_dir: Path, candidates_dir: Path | None =
         "low_latency": low,
         "lookahead": lookahead,
         "denoising": den,
+        "denoising_sharper": den_sharper,
         "still_wobble_deg": {k: still_wobble_deg(f, norm.mean) for k, f in ae_filters.items()},
         "sparc_ground_truth": sparc_per_axis(ref, vad),
         "figures": {
@@ -378,15 +381,18 @@ def targets(results: dict) -> list[dict]:
         out.append({"name": f"ProposedF {label} of all filters", "ok": bool(ok),
                     "detail": f"ProposedF {p[key]:.4f}; best other {best_other} "
                               f"{rows[best_other][key]:.4f}"})
-    for kind, row in results["denoising"].items():
-        gain = row["ProposedF_gain_vs_best_linear"]
-        best = min(row["mva_best_nmse"], row["gaussian_best_nmse"])
-        # dropout is what the autoencoder is for (it must beat any linear filter clearly);
-        # on Gaussian noise a tuned Gaussian is near optimal: not being worse is the target
-        need = 0.25 if kind == "dropout" else 0.0
-        name = (f">= {100 * need:.0f}% lower MSE than" if need else "MSE not above") + \
-            " the best-tuned MVA/Gaussian"
-        out.append({"name": f"denoising ({kind}): {name}", "ok": bool(gain >= need),
-                    "detail": f"ProposedF {row['ProposedF']:.4f} vs best linear {best:.4f} "
-                              f"({100 * gain:.1f}% lower)"})
+    sharper = results.get("denoising_sharper")
+    for motion, table in (("", results["denoising"]),
+                          (", motion with people's >2 Hz share", sharper and sharper["rows"])):
+        for kind, row in (table or {}).items():
+            gain = row["ProposedF_gain_vs_best_linear"]
+            best = min(row["mva_best_nmse"], row["gaussian_best_nmse"])
+            # dropout is what the autoencoder is for (it must beat any linear filter clearly);
+            # on Gaussian noise a tuned Gaussian is near optimal: not being worse is the target
+            need = 0.25 if kind == "dropout" else 0.0
+            name = (f">= {100 * need:.0f}% lower MSE than" if need else "MSE not above") + \
+                " the best-tuned MVA/Gaussian"
+            out.append({"name": f"denoising ({kind}{motion}): {name}", "ok": bool(gain >= need),
+                        "detail": f"ProposedF {row['ProposedF']:.4f} vs best linear "
+                                  f"{best:.4f} ({100 * gain:.1f}% lower)"})
     return out

@@ -373,14 +373,42 @@ def _filters_section(results: dict) -> str:
                 "look-ahead (ms)"], ll_rows)])
 
 
-def _denoising_section(results: dict) -> str:
+def _denoising_rows(table: dict) -> list[list[str]]:
     rows = []
-    for kind, r in results["denoising"].items():
+    for kind, r in table.items():
         rows.append([kind, fmt(r["noisy_input"], 4), fmt(r["ProposedF"], 4),
                      fmt(r.get("PaperAE"), 4), fmt(r.get("LowLatencyF"), 4),
                      f"{fmt(r['mva_best_nmse'], 4)} (w={r['mva_best_window']})",
                      f"{fmt(r['gaussian_best_nmse'], 4)} (σ={r['gaussian_best_sigma']:g})",
                      f"{100 * r['ProposedF_gain_vs_best_linear']:.1f}%"])
+    return rows
+
+
+_DENOISING_HEADER = ["noise", "noisy input", "ProposedF", "PaperAE", "LowLatencyF",
+                     "best MVA", "best Gaussian", "ProposedF vs best linear"]
+
+
+def _sharper_text(sharper: dict | None) -> str:
+    if not sharper:
+        return ""
+
+    def axes(values: list[float]) -> str:
+        return " / ".join(f"{v:.3f}" for v in values)
+
+    return "\n".join([
+        "### On motion with people's high-frequency content", "",
+        "The corpus moves more smoothly than people: share of angle power above 2 Hz "
+        f"{axes(sharper['share_corpus'])} on the test motion against "
+        f"{axes(sharper['share_reference'])} in the real reference (pitch / yaw / roll). The "
+        "same comparison on the test motion with its band above 2 Hz raised by "
+        f"{' / '.join(f'{g:.2f}' for g in sharper['gains'])} (`models/training/sharper.py`), "
+        "which gives it the reference's share; the best linear filters searched again on "
+        "this motion.", "",
+        md_table(_DENOISING_HEADER, _denoising_rows(sharper["rows"]))])
+
+
+def _denoising_section(results: dict) -> str:
+    rows = _denoising_rows(results["denoising"])
     return "\n".join([
         "## Denoising (paper Sec. 3.1 noise on clean test motion)", "",
         "Whole test utterances, noise from controller.noise (dropout: half the frames of "
@@ -389,9 +417,9 @@ def _denoising_section(results: dict) -> str:
         "moving-average window 1..101 and Gaussian sigma 0.3..40 (32 values); the best "
         "linear filter is chosen on the test data itself, which favours the baselines. "
         "nMSE over all frames.", "",
-        md_table(["noise", "noisy input", "ProposedF", "PaperAE", "LowLatencyF",
-                "best MVA", "best Gaussian", "ProposedF vs best linear"], rows), "",
-        _still_text(results.get("still_wobble_deg"))])
+        md_table(_DENOISING_HEADER, rows), "",
+        _still_text(results.get("still_wobble_deg")), "",
+        _sharper_text(results.get("denoising_sharper"))])
 
 
 def _still_text(wobble: dict | None) -> str:

@@ -74,6 +74,11 @@ def test_quick_training_writes_four_models_cards_and_a_report(quick):
     results = json.loads((out / "report_data" / "results.json").read_text())
     gain = np.asarray(results["variance_gain"])
     assert gain.shape == (3,) and np.isfinite(gain).all() and (gain > 0).all()
+    # denoising is checked again on test motion sharpened to people's share above 2 Hz
+    sharper = results["denoising_sharper"]
+    np.testing.assert_allclose(sharper["share_reference"], [0.087488, 0.082674, 0.05307])
+    assert set(sharper["rows"]) == {"dropout", "gaussian"}
+    assert "### On motion with people's high-frequency content" in report
     assert sorted(p.name for p in (out / "figures").glob("*.png"))  # figures beside it
     # the corpus was generated where the CLI says, with speaker-disjoint splits
     assert quick["corpus_meta"]["minutes"] >= 1.0
