@@ -35,7 +35,7 @@ from headsync.controller import metrics
 from headsync.core.rates import FRAME_RATE_HZ
 from headsync.models.training.data import Dataset, Norm, Utterance
 from headsync.models.training.designs import evaluate_designs
-from headsync.models.training.measures import concat_with_breaks, spread_in_speech
+from headsync.models.training.measures import concat_with_breaks, speech_nmse, spread_in_speech
 from headsync.models.training.sharper import sharper_test_motion
 
 if TYPE_CHECKING:
@@ -216,6 +216,39 @@ def variance_gain(utts: list[Utterance], reg, ae) -> np.ndarray:
     return 1.0 / np.maximum(spread_in_speech(ref, out, vad), 1e-6)
 
 
+# What the MSE of Table 3 rewards, beside the filters: a heavier smoother, and the
+# post-filter's output shrunk towards the mean pose.
+SMOOTHER_SIGMA = 12.0
+SHRINK = 0.9
+
+
+def mse_diagnostics(ds: Dataset, reg, ae, base_sigma: float | None) -> dict:
+    """nMSE (speaking regions) on the test and validation speakers of the post-filter, of its
+    own linear start alone (the Gaussian of the card's sigma), of a Gaussian of
+    :data:`SMOOTHER_SIGMA` frames and of the post-filter's output scaled by :data:`SHRINK`
+    about its mean: where the learned residual stands, and what the criterion rewards."""
+    from headsync.controller.filters import gaussian
+
+    out: dict[str, Any] = {"base_sigma": base_sigma, "smoother_sigma": SMOOTHER_SIGMA,
+                           "shrink": SHRINK}
+    for split in ("test", "val"):
+        utts = ds.split(split) if ds.splits.get(split) else []
+        if not utts:
+            continue
+        preds = [reg.offline(u.mfcc) for u in utts]
+        filtered = [ae.offline(p) for p in preds]
+        mean = np.concatenate(filtered).mean(axis=0)
+        row = {"ProposedF": speech_nmse(utts, filtered),
+               "smoother": speech_nmse(utts, [gaussian(SMOOTHER_SIGMA).offline(p)
+                                              for p in preds]),
+               "shrunk": speech_nmse(utts, [mean + SHRINK * (f - mean) for f in filtered])}
+        if base_sigma is not None:
+            row["lowpass_base"] = speech_nmse(utts, [gaussian(base_sigma).offline(p)
+                                                     for p in preds])
+        out[split] = row
+    return out
+
+
 def _shipped_postfilter_design(models_dir: Path) -> str | None:
     """Label of the post-filter design that training shipped, from its training record."""
     record = models_dir / "report_data" / "training.json"
@@ -341,6 +374,9 @@ def evaluate_models(ds: Dataset, models_dir: Path, candidates_dir: Path | None =
                             "savgol": {"window": fe.savgol.window, "order": fe.savgol.order},
                             "sway": {"freq_hz": SWAY_FREQ_HZ}},
         "filters": rows,
+        "mse_diagnostics": mse_diagnostics(
+            ds, reg, ae, ae.model.card.raw.get("architecture_detail", {}).get("lowpass", {})
+            .get("sigma_frames")),
         "variance_gain": None if gain is None else gain.tolist(),
         "designs": designs,
         "low_latency": low,

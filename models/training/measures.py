@@ -22,6 +22,17 @@ def concat_with_breaks(utts: list[Utterance], arrays: list[np.ndarray]
     return ref, np.concatenate(arrays), np.concatenate(vads)
 
 
+def speech_nmse(utts: list[Utterance], outputs: list[np.ndarray]) -> float:
+    """nMSE pooled over the speaking regions, as ``metrics.evaluate`` (Tables 3-4) pools it."""
+    from headsync.controller import metrics
+
+    ref, pred, vad = concat_with_breaks(utts, outputs)
+    mask = np.zeros(len(vad), dtype=bool)
+    for r in metrics.speaking_regions(vad, 2):
+        mask[r] = True
+    return float(metrics.normalised_mse(ref[mask], pred[mask]))
+
+
 def spread_in_speech(ref: np.ndarray, pred: np.ndarray, vad: np.ndarray) -> np.ndarray:
     """Per-axis spread of a prediction against the ground truth's, in speaking regions."""
     return pred[vad].std(axis=0) / np.maximum(ref[vad].std(axis=0), 1e-12)

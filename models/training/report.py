@@ -191,7 +191,8 @@ def _missed_targets_explained(results: dict, missed: list[dict]) -> list[str]:
             "unseen speakers are mostly slow motion that the speech does not determine "
             "(posture shifts, drift), which no filter of its output can remove; the fast "
             "part of the error a linear low-pass removes as well, and the >5 Hz rule makes "
-            "MVA and GaussianF exactly as smooth as ProposedF.")
+            "MVA and GaussianF exactly as smooth as ProposedF." + _mse_diagnostics_text(
+                results.get("mse_diagnostics")))
     if "ProposedF lowest KL" in names:
         ratio = "/".join(f"{v:.2f}" for v in prop["std_ratio"])
         sway = rows.get("LoudnessSway")
@@ -235,6 +236,24 @@ def _missed_targets_explained(results: dict, missed: list[dict]) -> list[str]:
                      "against the best linear filter).")
         out.append(text)
     return out
+
+
+def _mse_diagnostics_text(d: dict | None) -> str:
+    """What the learned residual does to the MSE, and what the MSE rewards."""
+    if not d or not d.get("test") or "lowpass_base" not in d["test"]:
+        return ""
+    test, val = d["test"], d.get("val")
+    text = (f" ProposedF's own linear start alone (its Gaussian, sigma {d['base_sigma']:g} "
+            f"frames) gives {test['lowpass_base']:.4f}: on these speakers the learned residual "
+            f"adds {test['ProposedF'] - test['lowpass_base']:+.4f}")
+    if val and "lowpass_base" in val:
+        text += (f", on the validation speakers {val['ProposedF'] - val['lowpass_base']:+.4f} "
+                 "(its effect on the regressor's output is within the spread between speakers)")
+    return text + (f". A smoother or a duller output has a lower MSE still (Gaussian sigma "
+                   f"{d['smoother_sigma']:g}: {test['smoother']:.4f}; ProposedF scaled by "
+                   f"{d['shrink']:g} about its mean: {test['shrunk']:.4f}): this criterion "
+                   "rewards a head that moves less, which is why the gesture sampler, not the "
+                   "filter, gives the motion its spread.")
 
 
 def _selection_section(training: dict | None) -> str:
