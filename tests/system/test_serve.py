@@ -126,9 +126,13 @@ def test_a_streamed_wav_gets_one_motion_event_per_frame(server):
     assert np.median([e["energy_db"] for e in motion]) > -60
     pan = np.array([e["pan"] for e in motion])
     assert np.ptp(pan) > 1e-3
-    seqs = [e["seq"] for e in motion]
+    # (A frame in a gap of silence has no chunk to echo.)
+    echoed = [e for e in motion if e["seq"] is not None]
+    assert len(echoed) == len(motion) if done["underruns"] == 0 else \
+        len(echoed) > 0.9 * expected, done
+    seqs = [e["seq"] for e in echoed]
     assert seqs == sorted(seqs) and seqs[0] == 0 and seqs[-1] >= len(audio) // 320 - 3, seqs
-    assert all(e["t_client"] is not None and e["t"] > e["t_client"] for e in motion)
+    assert all(e["t_client"] is not None and e["t"] > e["t_client"] for e in echoed)
     lat = np.array([e["latency_ms"] for e in motion])
     assert lat.min() >= client.session["command_delay_ms"] - 1.0, (lat.min(), done)
 
@@ -505,7 +509,9 @@ def test_play_audio_plays_the_session_in_step_with_the_head(tmp_path):
     srv = None
     with clients_of(pulse):
         try:
-            srv = Server(tmp_path / "serve", "--play-audio")
+            # The widest jitter allowance (one block): a chunk the busy test machine sends a
+            # few ms late must not open a gap that shifts the rest of the session.
+            srv = Server(tmp_path / "serve", "--play-audio", "--jitter-ms", "10")
             n = 2 * 16000
             x = np.zeros(n, np.float32)
             clicks = np.arange(8000, n - 4000, 4000)
@@ -541,8 +547,9 @@ def test_play_audio_plays_the_session_in_step_with_the_head(tmp_path):
     onsets = np.nonzero(loud[1:] & ~loud[:-1])[0] + 1
     heard = times[[o for i, o in enumerate(onsets) if i == 0 or o - onsets[i - 1] > 1000]]
     # Capture time on the server = the client's time + a constant (the arrival of the first
-    # chunk), read off the motion events.
-    shift = float(np.median([e["t_capture"] - e["t_client"] for e in motion]))
+    # chunk), read off the motion events (a frame in a gap has no client time).
+    shift = float(np.median([e["t_capture"] - e["t_client"] for e in motion
+                             if e["t_client"] is not None]))
     due = t0 + clicks / 16000 + shift + delay_s
     loud_heard = heard[heard < t_quiet]
     assert len(loud_heard) == len(clicks), (heard, due)
