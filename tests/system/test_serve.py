@@ -134,7 +134,10 @@ def test_a_streamed_wav_gets_one_motion_event_per_frame(server):
     assert seqs == sorted(seqs) and seqs[0] == 0 and seqs[-1] >= len(audio) // 320 - 3, seqs
     assert all(e["t_client"] is not None and e["t"] > e["t_client"] for e in echoed)
     lat = np.array([e["latency_ms"] for e in motion])
-    assert lat.min() >= client.session["command_delay_ms"] - 1.0, (lat.min(), done)
+    # After a late tick the frame nearest to the time is shown, up to half a tick early; the
+    # one it passed over is counted as dropped.
+    early_ms = 1.0 + (5.0 if done["dropped"] else 0.0)
+    assert lat.min() >= client.session["command_delay_ms"] - early_ms, (lat.min(), done)
 
 
 def test_the_dashboard_shows_a_served_session(tmp_path):
@@ -546,11 +549,14 @@ def test_play_audio_plays_the_session_in_step_with_the_head(tmp_path):
     loud = np.abs(recorded) > 0.1
     onsets = np.nonzero(loud[1:] & ~loud[:-1])[0] + 1
     heard = times[[o for i, o in enumerate(onsets) if i == 0 or o - onsets[i - 1] > 1000]]
-    # Capture time on the server = the client's time + a constant (the arrival of the first
-    # chunk), read off the motion events (a frame in a gap has no client time).
-    shift = float(np.median([e["t_capture"] - e["t_client"] for e in motion
-                             if e["t_client"] is not None]))
-    due = t0 + clicks / 16000 + shift + delay_s
+    # Capture time on the server = the client's time + the arrival of the first chunk, plus
+    # any gap a late chunk opened before it: read off the motion event nearest each click
+    # (a frame in a gap has no client time).
+    timed = [e for e in motion if e["t_client"] is not None]
+    t_client = np.array([e["t_client"] for e in timed])
+    shifts = np.array([e["t_capture"] - e["t_client"] for e in timed])
+    sent = t0 + clicks / 16000
+    due = sent + shifts[np.abs(t_client[None, :] - sent[:, None]).argmin(axis=1)] + delay_s
     loud_heard = heard[heard < t_quiet]
     assert len(loud_heard) == len(clicks), (heard, due)
     err_ms = (loud_heard - due) * 1e3
