@@ -23,6 +23,7 @@ from headsync.models.training.measures import (
     concat_with_breaks,
     finite_median,
     nan_to_none,
+    speech_mask,
     spread_in_speech,
 )
 
@@ -104,9 +105,7 @@ def _design_test_row(utts: list[Utterance], motions: list[np.ndarray],
     ref, pred, vad = concat_with_breaks(utts, motions)
     # nMSE pooled over the speaking regions of metrics.evaluate (Tables 3-4), spread as the
     # tables' "spread" column: the same numbers for the same motion
-    mask = np.zeros(len(vad), dtype=bool)
-    for r in metrics.speaking_regions(vad, 2):
-        mask[r] = True
+    mask = speech_mask(vad)
     corr, truth, envelope = [], [], []
     for u, m, loud in zip(utts, motions, loudness, strict=True):
         corr.append(metrics.loudness_speed_corr(loud, m))

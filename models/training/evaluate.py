@@ -222,21 +222,23 @@ SMOOTHER_SIGMA = 12.0
 SHRINK = 0.9
 
 
-def mse_diagnostics(ds: Dataset, reg, ae, base_sigma: float | None) -> dict:
-    """nMSE (speaking regions) on the test and validation speakers of the post-filter, of its
-    own linear start alone (the Gaussian of the card's sigma), of a Gaussian of
-    :data:`SMOOTHER_SIGMA` frames and of the post-filter's output scaled by :data:`SHRINK`
-    about its mean: where the learned residual stands, and what the criterion rewards."""
+def mse_diagnostics(splits: dict[str, tuple[list[Utterance], list[np.ndarray],
+                                             list[np.ndarray]]],
+                    base_sigma: float | None) -> dict:
+    """nMSE (speaking regions) per split of the post-filter, of its own linear start alone
+    (the Gaussian of the card's sigma), of a Gaussian of :data:`SMOOTHER_SIGMA` frames and of
+    the post-filter's output scaled by :data:`SHRINK` about its mean: where the learned
+    residual stands, and what the criterion rewards.
+
+    Args:
+        splits: per split name, its utterances, the regressor's output and the post-filter's.
+        base_sigma: the post-filter's low-pass sigma (frames), None for a design without one.
+    """
     from headsync.controller.filters import gaussian
 
     out: dict[str, Any] = {"base_sigma": base_sigma, "smoother_sigma": SMOOTHER_SIGMA,
                            "shrink": SHRINK}
-    for split in ("test", "val"):
-        utts = ds.split(split) if ds.splits.get(split) else []
-        if not utts:
-            continue
-        preds = [reg.offline(u.mfcc) for u in utts]
-        filtered = [ae.offline(p) for p in preds]
+    for split, (utts, preds, filtered) in splits.items():
         mean = np.concatenate(filtered).mean(axis=0)
         row = {"ProposedF": speech_nmse(utts, filtered),
                "smoother": speech_nmse(utts, [gaussian(SMOOTHER_SIGMA).offline(p)
@@ -247,6 +249,15 @@ def mse_diagnostics(ds: Dataset, reg, ae, base_sigma: float | None) -> dict:
                                                      for p in preds])
         out[split] = row
     return out
+
+
+def _filtered_split(ds: Dataset, split: str, reg, ae) -> dict:
+    """``{split: (utterances, regressor output, post-filter output)}``, or {} if it is empty."""
+    utts = ds.split(split) if ds.splits.get(split) else []
+    if not utts:
+        return {}
+    preds = [reg.offline(u.mfcc) for u in utts]
+    return {split: (utts, preds, [ae.offline(p) for p in preds])}
 
 
 def _shipped_postfilter_design(models_dir: Path) -> str | None:
@@ -375,7 +386,9 @@ def evaluate_models(ds: Dataset, models_dir: Path, candidates_dir: Path | None =
                             "sway": {"freq_hz": SWAY_FREQ_HZ}},
         "filters": rows,
         "mse_diagnostics": mse_diagnostics(
-            ds, reg, ae, ae.model.card.raw.get("architecture_detail", {}).get("lowpass", {})
+            {split: (utts, preds, proposed),
+             **(_filtered_split(ds, "val", reg, ae) if split != "val" else {})},
+            ae.model.card.raw.get("architecture_detail", {}).get("lowpass", {})
             .get("sigma_frames")),
         "variance_gain": None if gain is None else gain.tolist(),
         "designs": designs,

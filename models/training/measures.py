@@ -22,14 +22,22 @@ def concat_with_breaks(utts: list[Utterance], arrays: list[np.ndarray]
     return ref, np.concatenate(arrays), np.concatenate(vads)
 
 
+def speech_mask(vad: np.ndarray) -> np.ndarray:
+    """The frames of the speaking regions ``metrics.evaluate`` (Tables 3-4) pools over."""
+    from headsync.controller import metrics
+
+    mask = np.zeros(len(vad), dtype=bool)
+    for r in metrics.speaking_regions(vad, 2):
+        mask[r] = True
+    return mask
+
+
 def speech_nmse(utts: list[Utterance], outputs: list[np.ndarray]) -> float:
     """nMSE pooled over the speaking regions, as ``metrics.evaluate`` (Tables 3-4) pools it."""
     from headsync.controller import metrics
 
     ref, pred, vad = concat_with_breaks(utts, outputs)
-    mask = np.zeros(len(vad), dtype=bool)
-    for r in metrics.speaking_regions(vad, 2):
-        mask[r] = True
+    mask = speech_mask(vad)
     return float(metrics.normalised_mse(ref[mask], pred[mask]))
 
 
