@@ -457,11 +457,14 @@ class Runtime:
         self._notify_state("streaming", "")
         flushed = False
         self._stream_start = time.monotonic()
-        # Big batches (the paper mode's 25-frame windows) are computed as soon as their audio
-        # arrives; small ones in the tick, which wakes this real-time thread less often: on
-        # the Dynamixel bus, waking it for every 2-frame window of the low-latency mode cost
-        # 24 bus errors in 3 s (the SDK's read thread busy-waits and times out), none so.
-        early = int(getattr(self.pipeline, "batch_frames", 1)) >= EARLY_BATCH_FRAMES
+        # Batches are computed as soon as their audio arrives, in the slack before they are
+        # due: computed in the due tick, a 2-frame batch of the low-latency mode had 5 ms
+        # for wake-up and compute, and 2 % of its frames came late on a loaded machine (none
+        # so). Except on a bus whose driver thread busy-waits in this interpreter: there,
+        # waking for every 2-frame batch cost 24 bus errors in 3 s on the Dynamixel bus, so
+        # only big batches (the paper mode's 25-frame windows) are computed on arrival.
+        early = not getattr(self.driver, "wake_on_ticks_only", False) or \
+            int(getattr(self.pipeline, "batch_frames", 1)) >= EARLY_BATCH_FRAMES
         while True:
             wake = self._wait(process_audio=early)
             if self._stop_reason is not None:
@@ -860,7 +863,8 @@ class AudioInputError(RuntimeFailure):
     """The audio source failed mid-run (device gone, read error)."""
 
 
-# Process audio on arrival (between ticks) when the pipeline releases this many frames at once.
+# With a driver that wakes on ticks only: process audio on arrival (between ticks) when the
+# pipeline releases this many frames at once.
 EARLY_BATCH_FRAMES = 10
 # SCHED_FIFO priority of the control loop: above every normal process, below the kernel's own
 # real-time threads (50) and audio servers (typically 20 or more).

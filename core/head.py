@@ -42,7 +42,13 @@ class DriverStats:
 
 
 class HeadDriver(Protocol):
-    """What the runtime needs from a head. Implementations own their safety envelope."""
+    """What the runtime needs from a head. Implementations own their safety envelope.
+
+    Optional: a driver whose bus I/O runs in a thread of this interpreter and busy-waits for
+    replies (the Dynamixel SDK) sets the class attribute ``wake_on_ticks_only = True``. The
+    runtime then computes small batches in the tick instead of waking the real-time loop
+    between ticks to compute them as their audio arrives (which would starve that thread).
+    """
 
     stats: DriverStats
 

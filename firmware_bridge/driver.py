@@ -60,6 +60,10 @@ class DynamixelHead:
         port: Serial path overriding ``profile.port``.
     """
 
+    # The state reader's SDK calls busy-wait for replies in this interpreter (see
+    # core/head.py: the runtime does not wake between ticks for small batches).
+    wake_on_ticks_only = True
+
     def __init__(self, profile, config=None, port: str | None = None) -> None:
         self.profile = profile
         self.port_path = port or profile.port

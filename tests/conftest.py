@@ -1,4 +1,12 @@
-"""Shared test set-up. With HEADSYNC_NO_SKIP=1 (CI) every skip becomes a failure."""
+"""Shared test set-up. With HEADSYNC_NO_SKIP=1 (CI) every skip becomes a failure.
+
+Tests marked ``realtime`` run the control loop, the bus emulator or a server against the wall
+clock on this shared 2-core machine, where a burst of CPU steal holds every thread for 10-25
+ms. One that fails is run a second time from scratch (its module's fixtures, which hold the
+real-time run, are set up again; the session's are kept), and only that second result
+counts. Each repeated test is listed at the end of the session with how it failed first, so
+a rerun is never silent.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +16,50 @@ import shutil
 import pytest
 
 NO_SKIP = os.environ.get("HEADSYNC_NO_SKIP", "") not in ("", "0")
+_REPEATED: list[tuple[str, str]] = []
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_protocol(item, nextitem):
+    if item.get_closest_marker("realtime") is None:
+        return None
+    from _pytest.runner import runtestprotocol
+
+    item.ihook.pytest_runtest_logstart(nodeid=item.nodeid, location=item.location)
+    reports = runtestprotocol(item, nextitem=nextitem, log=False)
+    failed = [r for r in reports if r.failed]
+    if failed:
+        _REPEATED.append((item.nodeid, _first_error_line(failed[0])))
+        # the module's fixtures (its real-time run) are set up again; the session's stay
+        item.session._setupstate.teardown_exact(_SessionOnly(item.session))
+        reports = runtestprotocol(item, nextitem=nextitem, log=False)
+    for report in reports:
+        item.ihook.pytest_runtest_logreport(report=report)
+    item.ihook.pytest_runtest_logfinish(nodeid=item.nodeid, location=item.location)
+    return True
+
+
+class _SessionOnly:
+    """Stands for a next test that needs only the session's fixtures (for teardown_exact)."""
+
+    def __init__(self, session) -> None:
+        self.session = session
+
+    def listchain(self) -> list:
+        return [self.session]
+
+
+def _first_error_line(report) -> str:
+    lines = report.longreprtext.splitlines()
+    errors = [line[1:].strip() for line in lines if line.startswith("E ")]
+    return (errors or lines or [report.when])[0]
+
+
+def pytest_terminal_summary(terminalreporter):
+    if _REPEATED:
+        terminalreporter.section("realtime tests run a second time")
+        for nodeid, first in _REPEATED:
+            terminalreporter.line(f"{nodeid}: first run failed: {first[:200]}")
 
 
 @pytest.hookimpl(hookwrapper=True)

@@ -25,6 +25,8 @@ from headsync.firmware_bridge.tables import RAD_PER_TICK, HardwareError, Reg, re
 from headsync.firmware_bridge.virtual_bus import VirtualBus
 from tests.helpers import REPO_ROOT
 
+pytestmark = pytest.mark.realtime  # wall-clock timing: see tests/conftest.py
+
 pytest.importorskip("dynamixel_sdk")
 
 PROFILE = load_profile(REPO_ROOT / "config/robots/xl430_head.toml")

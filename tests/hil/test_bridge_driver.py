@@ -30,6 +30,8 @@ from headsync.firmware_bridge.tables import HardwareError, Reg, rad_to_ticks, re
 from headsync.firmware_bridge.virtual_bus import VirtualBus
 from tests.helpers import REPO_ROOT, head_motion
 
+pytestmark = pytest.mark.realtime  # wall-clock timing: see tests/conftest.py
+
 PROFILE = load_profile(REPO_ROOT / "config/robots/xl430_head.toml")
 IDS = (1, 2, 3)
 

@@ -23,6 +23,8 @@ from headsync.firmware_bridge.tables import HardwareError, Reg
 from headsync.firmware_bridge.virtual_bus import VirtualBus
 from tests.helpers import REPO_ROOT
 
+pytestmark = pytest.mark.realtime  # wall-clock timing: see tests/conftest.py
+
 PROFILE = load_profile(REPO_ROOT / "config/robots/xl430_head.toml")
 OK = sdk.COMM_SUCCESS
 

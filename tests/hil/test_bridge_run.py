@@ -20,6 +20,8 @@ from headsync.firmware_bridge.virtual_bus import VirtualBus
 from tests.helpers import REPO_ROOT
 from tests.model_factory import write_config, write_postfilter, write_regressor
 
+pytestmark = pytest.mark.realtime  # wall-clock timing: see tests/conftest.py
+
 PROFILE_PATH = REPO_ROOT / "config/robots/xl430_head.toml"
 IDS = (1, 2, 3)
 

@@ -25,6 +25,8 @@ from headsync.sim.lag import measure_lag_ms
 from headsync.sim.servo_physics import MujocoServoPhysics
 from tests.helpers import CONFIG_DIR
 
+pytestmark = pytest.mark.realtime  # wall-clock timing: see tests/conftest.py
+
 pytest.importorskip("dynamixel_sdk")
 
 PROFILE_PATH = CONFIG_DIR / "robots" / "xl430_head.toml"

@@ -73,6 +73,8 @@ SDK_POSE = r"""
 import json
 from reachy_mini import ReachyMini
 from reachy_mini.utils.rotation import Rotation
+
+pytestmark = pytest.mark.realtime  # wall-clock timing: see tests/conftest.py
 mini = ReachyMini(connection_mode="localhost_only", media_backend="no_media",
                   log_level="WARNING")
 pose = mini.get_current_head_pose()

@@ -19,6 +19,8 @@ from headsync.firmware_bridge.tables import RAD_PER_TICK, Reg
 from headsync.firmware_bridge.virtual_bus import VirtualBus
 from tests.helpers import REPO_ROOT
 
+pytestmark = pytest.mark.realtime  # wall-clock timing: see tests/conftest.py
+
 PROFILE_PATH = REPO_ROOT / "config/robots/xl430_head.toml"
 PROFILE = load_profile(PROFILE_PATH)
 

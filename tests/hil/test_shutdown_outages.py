@@ -22,6 +22,7 @@ import dataclasses
 import time
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
@@ -31,6 +32,8 @@ from headsync.firmware_bridge.fault_specs import apply_fault_spec
 from headsync.firmware_bridge.tables import Reg
 from headsync.firmware_bridge.virtual_bus import HOST_MARGIN_MS, VirtualBus
 from tests.hil.test_bridge_driver import IDS, PROFILE
+
+pytestmark = pytest.mark.realtime  # wall-clock timing: see tests/conftest.py
 
 SHUTDOWN_TIMEOUT_S = 0.8
 # An outage that ends this long before the deadline leaves time for one more round (two

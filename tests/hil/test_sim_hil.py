@@ -26,6 +26,8 @@ from headsync.sim.playback import simulate, windowed_sparc
 from headsync.sim.servo_physics import MujocoServoPhysics
 from tests.sim_helpers import shipped_models_config, speech_clip, tuned_xl430
 
+pytestmark = pytest.mark.realtime  # wall-clock timing: see tests/conftest.py
+
 SECONDS = 10.0
 SPARC_REL_TOL = 0.05
 RMS_MAX_DEG = 1.5

@@ -24,7 +24,7 @@ import pytest
 
 from tests.helpers import REPO_ROOT
 
-pytestmark = pytest.mark.system
+pytestmark = [pytest.mark.system, pytest.mark.realtime]
 
 CHROMIUM = Path("/usr/bin/chromium")
 # No network beyond loopback, no first-run or background traffic, a fresh profile per module.

@@ -30,7 +30,7 @@ from tests.helpers import REPO_ROOT
 from tests.model_factory import speechlike, write_test_models_config
 from tests.pulse import clients_of, start_pulse
 
-pytestmark = pytest.mark.system
+pytestmark = [pytest.mark.system, pytest.mark.realtime]
 SR = 16000
 REPO = REPO_ROOT
 

@@ -30,6 +30,8 @@ from headsync.sim.backend import MujocoHead
 from tests.scripted_pipeline import ScriptedPipeline
 from tests.sim_helpers import XL430_PROFILE
 
+pytestmark = pytest.mark.realtime  # wall-clock timing: see tests/conftest.py
+
 TOLERANCE_MS = 10.0
 LEAD_S = 0.5
 
@@ -49,7 +51,10 @@ def _crossings(t: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 
 def _run(tmp_path, lags_ms: tuple[float, float, float] | None) -> dict:
-    config = load_config(overrides={"runtime": {"ramp_s": 0.2}})
+    # A 20 ms margin (frames ready 20 ms before their first write, not 5) so that a loaded
+    # machine does not make frames late; the sound is delayed by the same margin, so what is
+    # measured, head against sound, is unchanged.
+    config = load_config(overrides={"runtime": {"ramp_s": 0.2, "latency_margin_ms": 20.0}})
     profile = load_profile(XL430_PROFILE)
     if lags_ms is not None:
         profile = dataclasses.replace(profile, joints={

@@ -35,6 +35,8 @@ from tests.sim_helpers import (
     tuned_xl430,
 )
 
+pytestmark = pytest.mark.realtime  # wall-clock timing: see tests/conftest.py
+
 LEAD_SILENCE_S = 2.0
 THRESHOLD_RAD = np.radians(0.2)
 TOLERANCE_MS = 20.0

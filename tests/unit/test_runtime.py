@@ -29,6 +29,8 @@ from headsync.core.profile import load_profile
 from headsync.core.resources import resolve_path
 from tests.model_factory import speechlike, write_test_models_config
 
+pytestmark = pytest.mark.realtime  # wall-clock timing: see tests/conftest.py
+
 SR = 16000
 START_POSE = np.array([0.3, -0.2, 0.1])
 
