@@ -33,6 +33,8 @@ from headsync.firmware_bridge.reachy_mini.sim_daemon import (
 )
 from tests.helpers import REPO_ROOT
 
+pytestmark = pytest.mark.realtime  # wall-clock timing: see tests/conftest.py
+
 PROFILE = REPO_ROOT / "config/robots/reachy_mini.toml"
 CLIP = REPO_ROOT / "sim/assets/speech/audio_1.wav"  # 5.04 s of speech, 16 kHz
 LONG_CLIP = REPO_ROOT / "sim/assets/sample_speech.wav"  # 17.6 s
@@ -73,8 +75,6 @@ SDK_POSE = r"""
 import json
 from reachy_mini import ReachyMini
 from reachy_mini.utils.rotation import Rotation
-
-pytestmark = pytest.mark.realtime  # wall-clock timing: see tests/conftest.py
 mini = ReachyMini(connection_mode="localhost_only", media_backend="no_media",
                   log_level="WARNING")
 pose = mini.get_current_head_pose()

@@ -29,10 +29,14 @@ from tests.sim_helpers import shipped_models_config, speech_clip, tuned_xl430
 pytestmark = pytest.mark.realtime  # wall-clock timing: see tests/conftest.py
 
 SECONDS = 10.0
-SPARC_REL_TOL = 0.05
+# The replay below takes the same targets on the exact tick grid; the physics behind the bus
+# takes each when it was written, up to the loop's wake-up jitter late, which roughens that
+# head on a loaded machine: SPARC 5.1 % apart in a CI run, 6.5 % in the worst runs seen.
+SPARC_REL_TOL = 0.08
 RMS_MAX_DEG = 1.5
 LAG_MAX_MS = 30.0
 LIMIT_TOL_RAD = 2 * 2 * np.pi / 4096
+MAX_DROPPED = 0.05  # frames (or ticks) the shared machine may cost: see the first test
 
 
 @pytest.fixture(scope="module")
@@ -92,8 +96,11 @@ def test_no_bus_errors_and_every_frame_written(hil) -> None:
     frames = hil["frames"]
     assert np.all(np.diff(frames) >= 1), "frames repeated or out of order"
     assert frames[-1] >= SECONDS * 100 - 2
-    # the runtime skips a frame that misses its tick; on a busy 2-core machine a few may
-    assert len(frames) >= 0.99 * SECONDS * 100, f"{SECONDS * 100 - len(frames):.0f} dropped"
+    # The runtime skips a frame that misses its tick. Here the emulated servos, their 500 Hz
+    # physics and the controller share one interpreter on 2 cores, and a late tick passes a
+    # frame over: 1.8-3.3 % of them in 6 runs while the VM lost CPU to its host (once 10 %).
+    assert len(frames) >= (1 - MAX_DROPPED) * SECONDS * 100, \
+        f"{SECONDS * 100 - len(frames):.0f} dropped"
 
 
 def test_tracking_over_the_bus_within_the_same_bounds(hil) -> None:
@@ -110,11 +117,13 @@ def test_tracking_over_the_bus_within_the_same_bounds(hil) -> None:
 
 def test_sparc_over_the_bus_matches_the_in_process_head(hil) -> None:
     # The targets the runtime wrote over the bus, tick by tick, into the in-process head:
-    # the same command stream, so any difference is the bus path's (pty, emulator, physics
-    # stepped at packet times) and not the scheduling of the frames.
+    # the same command stream, so the difference is the bus path's (pty, emulator, physics
+    # stepped at packet times, the writes' jitter: see SPARC_REL_TOL), not the frames'.
     config, profile = hil["config"], hil["profile"]
     assert hil["tick_s"] == pytest.approx(0.01, rel=0.01)
-    assert hil["missed_ticks"] <= 0.01 * len(hil["sent"])
+    # (a tick the loop missed holds the last target in both: the stream replayed is the one
+    # the servos got)
+    assert hil["missed_ticks"] <= MAX_DROPPED * len(hil["sent"])
     positions, _, _ = simulate(hil["sent"], profile, config)
     local = windowed_sparc(angular_speed(joints_to_rotvec(positions), 100.0), 100.0)
     over_bus = windowed_sparc(angular_speed(joints_to_rotvec(hil["head"]), 100.0), 100.0)
