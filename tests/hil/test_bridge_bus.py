@@ -9,6 +9,7 @@ answer to its next instruction (the SDK then took it for that answer).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import subprocess
@@ -127,8 +128,10 @@ def test_shutdown_on_a_healthy_bus_succeeds_every_time(caplog) -> None:
     # emulator: "could not clear the bus watchdog" and "torque off failed" on every servo.
     caplog.set_level(logging.WARNING, logger="firmware_bridge")
     with VirtualBus(PROFILE) as vbus:
+        # the emulated servos share this process: a host waits the bus's reply margin for them
+        profile = dataclasses.replace(PROFILE, reply_margin_ms=vbus.reply_margin_ms)
         for _ in range(3):
-            head = DynamixelHead(PROFILE, None, vbus.port_path)
+            head = DynamixelHead(profile, None, vbus.port_path)
             head.start()
             head.ramp_to(np.array([0.3, -0.2, 0.1]), 0.1)
             _in_realtime_thread(head.stop)
