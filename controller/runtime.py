@@ -459,10 +459,11 @@ class Runtime:
         self._stream_start = time.monotonic()
         # Batches are computed as soon as their audio arrives, in the slack before they are
         # due: computed in the due tick, a 2-frame batch of the low-latency mode had 5 ms
-        # for wake-up and compute, and 2 % of its frames came late on a loaded machine (none
-        # so). Except on a bus whose driver thread busy-waits in this interpreter: there,
-        # waking for every 2-frame batch cost 24 bus errors in 3 s on the Dynamixel bus, so
-        # only big batches (the paper mode's 25-frame windows) are computed on arrival.
+        # for wake-up and compute, and 82 of 1764 frames came late on a loaded machine (8
+        # so; medians of 3 runs). Except on a bus whose driver thread busy-waits in this
+        # interpreter: waking for every 2-frame batch cost 24 bus errors in 3 s on the
+        # Dynamixel bus, so there only big batches (the paper mode's 25-frame windows) are
+        # computed on arrival.
         early = not getattr(self.driver, "wake_on_ticks_only", False) or \
             int(getattr(self.pipeline, "batch_frames", 1)) >= EARLY_BATCH_FRAMES
         while True:
