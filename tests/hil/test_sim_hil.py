@@ -98,8 +98,8 @@ def test_no_bus_errors_and_every_frame_written(hil) -> None:
     assert frames[-1] >= SECONDS * 100 - 2
     # The runtime skips a frame that misses its tick. Here the emulated servos, their 500 Hz
     # physics and the controller share one interpreter on 2 cores, and a late tick passes a
-    # frame over: 1.8-3.3 % of them in 6 local runs while the VM lost CPU to its host, 2.5-10 %
-    # in 4 CI runs then. The count is timing (`make bench`); this checks the loop kept up.
+    # frame over: 1.8-3.3 % of them in 6 local runs while the VM lost CPU to its host, 3-10 %
+    # in the 4 attempts of 2 CI runs. The count is timing; this checks the loop kept up.
     assert len(frames) >= (1 - MAX_DROPPED) * SECONDS * 100, \
         f"{SECONDS * 100 - len(frames):.0f} dropped"
 
