@@ -11,7 +11,6 @@ process started here is checked gone afterwards.
 
 from __future__ import annotations
 
-import csv
 import json
 import os
 import signal
@@ -23,6 +22,7 @@ import time
 import numpy as np
 import pytest
 
+from headsync.controller.telemetry import read_telemetry
 from headsync.core.profile import load_profile
 from headsync.core.servo_lag import chirp, fit_lag_s
 from headsync.firmware_bridge.reachy_mini.sim_daemon import (
@@ -128,18 +128,6 @@ def _tracking(t: np.ndarray, cmd: np.ndarray, meas: np.ndarray) -> tuple[float, 
     return lag, float(np.sqrt(np.mean(err ** 2)) / np.sqrt(np.mean(motion ** 2)))
 
 
-def _telemetry(path) -> dict[str, np.ndarray]:
-    lines = [ln for ln in path.read_text().splitlines() if not ln.startswith("#")]
-    rows = list(csv.DictReader(lines))
-    out = {"phase": np.array([r["phase"] for r in rows]),
-           "t": np.array([float(r["t"]) for r in rows]),
-           "tick": np.array([int(r["tick"]) for r in rows]),
-           "late": np.array([r["late"] == "1" for r in rows])}
-    for key in ("sent", "read"):
-        out[key] = np.array([[float(r[f"{key}_{j}"]) for j in JOINTS] for r in rows])
-    return out
-
-
 @pytest.fixture(scope="module")
 def daemon(tmp_path_factory):
     reason = unavailable_reason()
@@ -190,7 +178,7 @@ def test_speech_run_tracks_within_the_sdks_response_and_ends_at_neutral(
     profile = load_profile(PROFILE)
     assert s["servo_lag_ms"] == {n: profile.joint(n).lag_ms for n in JOINTS}
 
-    tel = _telemetry(telemetry_path)
+    tel = read_telemetry(telemetry_path)
     # Ticks are grid slots (t = t0 + tick / 100 Hz): a tick whose write came more than half a
     # period after its slot is one where two frames were due. The slots' t0 is the median
     # offset of the writes (the loop's jitter is 0.1 ms).
@@ -199,9 +187,9 @@ def test_speech_run_tracks_within_the_sdks_response_and_ends_at_neutral(
     late_ms = dict(zip(tel["tick"][ticking].tolist(),
                        (1e3 * (tel["t"][ticking] - t0 - tel["tick"][ticking] / 100.0)).tolist(),
                        strict=True))
-    for tick in tel["tick"][(tel["phase"] == "dropped") & ~tel["late"]].tolist():
+    for tick in tel["tick"][(tel["phase"] == "dropped") & (tel["late"] == 0)].tolist():
         assert late_ms.get(tick, 0.0) > 4.0, f"frame passed over at tick {tick}, on time"
-    t, sent, read = tel["t"][ticking], tel["sent"][ticking], tel["read"][ticking]
+    t, sent, read = tel["t"][ticking], tel.triple("sent")[ticking], tel.triple("read")[ticking]
     assert np.all(np.isfinite(read))
     # the same motion played through the SDK alone: what the simulated robot itself does
     sdk = _sdk_response(daemon, sent, tmp_path)
@@ -217,7 +205,8 @@ def test_speech_run_tracks_within_the_sdks_response_and_ends_at_neutral(
         assert rel_err < sdk_err + 0.1, (name, rel_err, sdk_err)
 
     # the ramp out ends at neutral, and the SDK's read-back (a new client) says it stayed there
-    np.testing.assert_allclose(tel["sent"][tel["phase"] == "ramp_out"][-1], 0.0, atol=1e-9)
+    np.testing.assert_allclose(tel.triple("sent")[tel["phase"] == "ramp_out"][-1], 0.0,
+                               atol=1e-9)
     after = _sdk(daemon, SDK_POSE)
     assert np.max(np.abs(after["joints"])) < 0.03
     assert np.linalg.norm(after["translation"]) < 0.002
