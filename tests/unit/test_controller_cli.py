@@ -73,6 +73,7 @@ def wait_for_frames(telemetry: Path, n: int, timeout: float = 30.0) -> None:
 # --- a normal run ---------------------------------------------------------------------------
 
 
+@pytest.mark.realtime  # a real-time run against the wall clock: see tests/conftest.py
 def test_run_on_a_wav_is_paced_in_real_time_and_writes_the_summary(models, tmp_path):
     wav = wav_file(tmp_path / "speech.wav", 2.0)
     summary, tel, rec = tmp_path / "summary.json", tmp_path / "t.csv", tmp_path / "rec.csv"
